@@ -5,10 +5,12 @@ with a derivative-free optimiser (scipy Nelder-Mead on the same objective) in th
     python benchmarks/bench_tuning.py --smoke    # 30 s mission (well under 2 minutes)
 
 Problem: the four GNSS sigmas (two antennas, horizontal / vertical) started 3-10x off, ESKF,
-innovation NLL (scaled by the measurement count). Gradient-based: optimistix BFGS. Baseline:
-scipy Nelder-Mead (adaptive) from the same start on the same jitted objective, to the same
-objective tolerance. Reported: wall seconds (best of 3 for forward / gradient, after compile),
-evaluations, final objective of each, and the ratios. Nelder-Mead is run on the shortest
+innovation NLL (scaled by the measurement count). Gradient-based: optimistix BFGS and Fisher
+scoring (the default of ``jaxslam tune`` for the NLL). Baseline: scipy Nelder-Mead (adaptive)
+from the same start on the same jitted objective, to the same objective tolerance. Reported: wall seconds (best of 3 for forward / gradient, after compile),
+evaluations, final objective of each, and the ratios. The gradient is forward mode (one tangent per
+parameter, with the Fisher information from the same pass); the full run also times reverse mode
+through the checkpointed scan for comparison. Nelder-Mead is run on the shortest
 mission only in full mode (on 1 h it would take hours); the ratio is stated for that mission.
 """
 
@@ -21,6 +23,7 @@ import os
 import sys
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,7 +59,11 @@ def _start() -> Config:
     )
 
 
-def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int) -> dict:
+def _reverse_vg(u, pb):
+    return jax.value_and_grad(ob.objective)(u, pb)
+
+
+def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = True) -> dict:
     sc = SimScenario(duration_s=duration_s, static_s=5.0, survey=SurveyGeometry(leg_length_m=60.0))
     t0 = time.perf_counter()
     log = simulate_mission(sc, seed=1)
@@ -66,10 +73,16 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int) -> dict:
     pb = ob.scaled(ob.make_problem([log], cfg, ts, "eskf"))
     u0 = jnp.asarray(ts.initial(cfg))
     fwd, _, _ = best_of(ob.objective_jit, u0, pb, k=3, warmup=1)
-    grad, _, _ = best_of(ob.value_and_grad, u0, pb, k=3, warmup=1)
-    r = optimize.minimize(ob.objective, u0, pb, "bfgs", tol=1e-6, maxiter=200)
+    grad, _, _ = best_of(ob.value_and_grad, u0, pb, k=3, warmup=1)  # forward mode (+ Fisher)
+    rev = None
+    if reverse:  # the same gradient by reverse mode through the checkpointed scan
+        rev, _, _ = best_of(eqx.filter_jit(_reverse_vg), u0, pb, k=3, warmup=1)
+    r = optimize.minimize(ob.objective_fwdgrad, u0, pb, "bfgs", tol=1e-6, maxiter=200)
     # a second run: the tuning time without compilation
-    r = optimize.minimize(ob.objective, u0, pb, "bfgs", tol=1e-6, maxiter=200)
+    r = optimize.minimize(ob.objective_fwdgrad, u0, pb, "bfgs", tol=1e-6, maxiter=200)
+    # Fisher scoring (fit's default for the NLL), also warm
+    sc_r = optimize.minimize_scoring(pb, [u0], tol=1e-6)
+    sc_r = optimize.minimize_scoring(pb, [u0], tol=1e-6)
     rec = {
         "bench": "tuning",
         "duration_s": duration_s,
@@ -78,11 +91,18 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int) -> dict:
         "forward_s": fwd,
         "gradient_s": grad,
         "gradient_over_forward": grad / fwd,
+        "reverse_gradient_s": rev,
+        "reverse_over_forward": None if rev is None else rev / fwd,
         "bfgs_s": r.seconds,
         "bfgs_evals": r.n_eval,
         "bfgs_fun": r.fun,
         "bfgs_converged": r.converged,
         "fitted": np.exp(r.x).tolist(),
+        "scoring_s": sc_r.seconds,
+        "scoring_evals": sc_r.n_eval,
+        "scoring_converged": sc_r.converged,
+        "scoring_fitted": np.exp(sc_r.x).tolist(),
+        "bfgs_over_scoring_seconds": r.seconds / sc_r.seconds,
     }
     if nelder_mead:
         nm = optimize.minimize(ob.objective, u0, pb, "nelder-mead", tol=1e-6, maxiter=nm_maxfev // 2)
@@ -101,14 +121,15 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     logging.getLogger("jaxslam").setLevel(logging.ERROR)
     if args.smoke:
-        rows = [bench(30.0, True, 400)]
+        rows = [bench(30.0, True, 400, reverse=False)]
     else:
         rows = [bench(600.0, True, 2000), bench(3600.0, False, 0)]
     table(
         rows,
         [
             ("duration_s", "mission s"), ("forward_s", "forward s"), ("gradient_s", "grad s"),
-            ("gradient_over_forward", "grad/fwd"), ("bfgs_s", "BFGS s"), ("bfgs_evals", "BFGS evals"),
+            ("gradient_over_forward", "grad/fwd"), ("reverse_over_forward", "rev grad/fwd"), ("bfgs_s", "BFGS s"), ("bfgs_evals", "BFGS evals"),
+            ("scoring_s", "scoring s"), ("scoring_evals", "scoring evals"), ("bfgs_over_scoring_seconds", "BFGS/scoring s"),
             ("nm_s", "NM s"), ("nm_evals", "NM evals"), ("nm_over_bfgs_seconds", "NM/BFGS s"),
         ],
         title="tuning: gradient-based (optimistix BFGS) vs derivative-free (scipy Nelder-Mead)",

@@ -25,6 +25,7 @@ __all__ = [
     "FilterConfig",
     "OutputConfig",
     "SonarConfig",
+    "SmootherConfig",
     "Config",
     "config_from_dict",
     "config_to_dict",
@@ -128,6 +129,19 @@ class SonarConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class SmootherConfig:
+    """The mission smoother of ``reprocess`` (``jaxslam.smoother.mission``): ``mode`` "batch"
+    (the whole mission in one factor graph) or "fixed_lag" (bounded memory: windows of
+    ``window_keyframes`` keyframes, ``step_keyframes`` of them reported and marginalised per
+    window; keyframes are at the GNSS fix stamps)."""
+
+    mode: str = "batch"
+    window_keyframes: int = 200
+    step_keyframes: int = 100
+    max_iterations: int = 30  # Levenberg-Marquardt iterations per solve
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     topics: Topics = Topics()
     imu: ImuConfig = ImuConfig()
@@ -136,10 +150,11 @@ class Config:
     filter: FilterConfig = FilterConfig()
     output: OutputConfig = OutputConfig()
     sonar: SonarConfig = SonarConfig()
+    smoother: SmootherConfig = SmootherConfig()
 
 
 _NESTED = {
-    Config: ("topics", "imu", "gnss", "initial", "filter", "output", "sonar"),
+    Config: ("topics", "imu", "gnss", "initial", "filter", "output", "sonar", "smoother"),
     GnssConfig: ("primary", "secondary"),
 }
 _NULLABLE_SECTIONS = {"gnss.secondary"}
@@ -195,6 +210,10 @@ def _coerce(value: Any, hint: Any, key: str):
         return value
     if hint is float:
         return _number(value, key)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
     if hint is str:
         if not isinstance(value, str):
             raise ConfigError(f"{key}: expected a string, got {value!r}")
@@ -242,6 +261,16 @@ def _validate(cfg: Config) -> Config:
             raise ConfigError(f"{key}: must be > 0, got {v!r}")
     if not cfg.sonar.blind_zone_m >= 0.0 or not all(math.isfinite(v) for v in cfg.sonar.lever_arm_frd + cfg.sonar.mounting_rpy_deg):
         raise ConfigError("sonar: blind_zone_m must be >= 0 and the mounting finite")
+    sm = cfg.smoother
+    if sm.mode not in ("batch", "fixed_lag"):
+        raise ConfigError(f"smoother.mode: must be 'batch' or 'fixed_lag', got {sm.mode!r}")
+    if not 1 <= sm.step_keyframes < sm.window_keyframes:
+        raise ConfigError(
+            "smoother: needs 1 <= step_keyframes < window_keyframes, got "
+            f"step_keyframes={sm.step_keyframes}, window_keyframes={sm.window_keyframes}"
+        )
+    if sm.max_iterations < 1:
+        raise ConfigError(f"smoother.max_iterations: must be >= 1, got {sm.max_iterations}")
     if cfg.filter.type not in ("ukfm", "eskf"):
         raise ConfigError(f"filter.type: must be 'ukfm' or 'eskf', got {cfg.filter.type!r}")
     if cfg.filter.ukf_weights not in ("unscented", "symmetric"):

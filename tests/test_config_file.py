@@ -65,6 +65,10 @@ NON_DEFAULT = {
     "sonar.mounting_rpy_deg": [0.5, -1.0, 0.2],
     "sonar.blind_zone_m": 1.5,
     "sonar.resolution_m": 0.25,
+    "smoother.mode": "fixed_lag",
+    "smoother.window_keyframes": 150,
+    "smoother.step_keyframes": 50,
+    "smoother.max_iterations": 12,
 }
 
 
@@ -277,6 +281,11 @@ def test_unknown_key_names_key_and_file(tmp_path, text, words):
         ("filter:\n  earth_rotation: 1\n", "filter.earth_rotation"),
         ("output:\n  rate_hz: .nan\n", "output.rate_hz"),
         ("imu: [1, 2]\n", "imu"),
+        ("smoother:\n  mode: incremental\n", "smoother.mode"),
+        ("smoother:\n  window_keyframes: 20.5\n", "smoother.window_keyframes"),
+        ("smoother:\n  step_keyframes: true\n", "smoother.step_keyframes"),
+        ("smoother:\n  window_keyframes: 50\n  step_keyframes: 50\n", "step_keyframes < window_keyframes"),
+        ("smoother:\n  max_iterations: 0\n", "smoother.max_iterations"),
     ],
 )
 def test_wrong_types_and_values_name_key_and_file(tmp_path, text, key):

@@ -101,3 +101,28 @@ def test_fixed_lag_memory_bounded_by_window(runs):
     # while the batch graph grows with the mission
     full = mission.window_stats(batch.graph, batch.values)
     assert full["n"] == 15 * batch.n_keyframes and full["bytes"] > 2.5 * fl.windows["max_bytes"]
+
+
+def test_reprocess_smoother_section_selects_fixed_lag(runs, tmp_path):
+    """``smoother.mode: fixed_lag`` in the configuration is what ``reprocess`` runs: the same
+    estimates as :func:`mission.smooth_log` with that window, recorded in summary.json."""
+    import json
+
+    from jaxslam.config import SmootherConfig
+    from jaxslam.io.outputs import write_outputs
+
+    log, cfg, filt, batch, fl = runs
+    cfg_fl = dataclasses.replace(cfg, smoother=SmootherConfig(mode="fixed_lag", window_keyframes=W, step_keyframes=S))
+    got = mission.smooth_log_configured(log, cfg_fl, filt)
+    assert got.windows["count"] == fl.windows["count"] == 6
+    np.testing.assert_allclose(got.solution.p_ned, fl.solution.p_ned, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.solution.P, fl.solution.P, rtol=1e-9, atol=1e-15)
+    got_b = mission.smooth_log_configured(log, cfg, filt)  # the default section: batch
+    assert got_b.windows is None
+    np.testing.assert_allclose(got_b.solution.p_ned, batch.solution.p_ned, rtol=0, atol=1e-9)
+    summary = write_outputs(tmp_path / "run", filt, mission="mc300", config=cfg_fl, report=False, smoothed=got)
+    on_disk = json.loads((tmp_path / "run" / "summary.json").read_text())
+    for s in (summary, on_disk):
+        sm = s["smoother"]
+        assert sm["mode"] == "fixed_lag" and sm["windows"]["count"] == 6 and sm["windows"]["window"] == W
+        assert sm["keyframes"] == 196

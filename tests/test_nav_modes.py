@@ -13,7 +13,7 @@ from _mc import errors, nees, noisy_log, truth_run
 from jaxslam import pipeline
 from jaxslam.config import Config, FilterConfig, GnssConfig, InitialConfig
 from jaxslam.filters.timeline import build_timeline
-from jaxslam.measurements import GnssFixes, MissionLog
+from jaxslam.measurements import MissionLog
 
 
 @pytest.fixture(scope="module")

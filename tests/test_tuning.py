@@ -1,8 +1,10 @@
 """Tuning layer (issue 4): objective gradients against finite differences, recovery of GNSS sigmas
-started 3-10x off with the NIS inside its 95 % band after tuning, optimiser drivers by name."""
+started 3-10x off with the NIS inside its 95 % band after tuning, optimiser drivers by name, the
+Cholesky-log parameterisation of full covariances."""
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -93,18 +95,34 @@ def test_objective_gradients_match_finite_differences(truth, kind):
 
 
 def test_tune_recovers_gnss_sigmas_and_nis_in_band(truth):
+    """Fisher scoring (the default of ``fit`` for the NLL) from 3-10x off recovers the four
+    sigmas within 10 % with the NIS in band; optimistix BFGS on the same problem (its gradient by
+    the forward-mode custom VJP) reaches the same optimum. On these log-sigmas the two need
+    about as many evaluations (measured 24 and 25: far above the optimum a scoring step in
+    ``log sigma`` is at most 1/2); on lever arms and latency scoring needs 6 where BFGS needs
+    114 (tests/test_calibration.py)."""
     sc, res = truth
     log = noisy_log(sc, res, 3)
     truth_vals = np.array([0.015, 0.03, 0.015, 0.03])
     start = _off(Config(), 0.15, 0.005, 0.0045, 0.3)  # 10x, 1/6, 1/3.3, 10x
-    r = optimize.fit([log], start, SIGMA_KEYS, method="bfgs", maxiter=100)
-    assert r.opt.converged, r.opt.message
+    r = optimize.fit([log], start, SIGMA_KEYS, maxiter=100)
+    assert r.opt.method == "scoring" and r.opt.converged, r.opt.message
+    print("scoring iterations", r.opt.n_iter, "evaluations", r.opt.n_eval)
+    assert r.opt.n_iter < 40 and r.opt.history[-1] == min(r.opt.history)  # never ends uphill
     rel = np.abs(r.fitted / truth_vals - 1)
     assert np.all(rel < 0.10), (r.fitted, rel)
     for name, d in r.nis_after.items():
         assert d["in_band"], (name, d)
     assert not all(d["in_band"] for d in r.nis_before.values())
     assert r.objective_after < r.objective_before
+    # BFGS from the same start: the same optimum (NLL scaled by the measurement count)
+    ts = TunableSet.from_keys(SIGMA_KEYS)
+    pb = ob.scaled(ob.make_problem([log], start, ts, "eskf"))
+    b = optimize.minimize(ob.objective_fwdgrad, ts.initial(start), pb, "bfgs", maxiter=100, tol=1e-8)
+    assert b.converged, b.message
+    np.testing.assert_allclose(np.exp(b.x), r.fitted, rtol=2e-3)
+    assert b.fun == pytest.approx(r.objective_after * pb.scale, rel=1e-7)
+    print("bfgs evaluations", b.n_eval)
 
 
 def _quadratic(u, args):
@@ -125,3 +143,129 @@ def test_drivers_converge_and_flag_non_convergence(method):
     if method != "newton":  # two iterations are not enough: flagged, with a message
         bad = optimize.minimize(_quadratic, np.full(3, 3.0), c, method, tol=1e-12, maxiter=2)
         assert not bad.converged and bad.message
+
+
+def test_scoring_needs_a_tuning_problem():
+    with pytest.raises(ValueError, match="minimize_scoring"):
+        optimize.minimize(_quadratic, np.zeros(3), jnp.zeros(3), "scoring")
+    with pytest.raises(ValueError, match="unknown optimiser 'simplex'"):
+        optimize.minimize(_quadratic, np.zeros(3), jnp.zeros(3), "simplex")
+
+
+# ---- Cholesky-log parameterisation of full covariances (issue 4, item 1) -------------------
+def _gauss_nll(u, args):
+    """Gaussian NLL (up to a constant) of zero-mean samples ``(M, n)`` under ``Sigma(u)``."""
+    ts, samples = args
+    S = ts.physical(u)["cov"]
+    L = jnp.linalg.cholesky(S)
+    z = jax.scipy.linalg.solve_triangular(L, samples.T, lower=True)
+    return 0.5 * jnp.sum(z**2) / samples.shape[0] + jnp.sum(jnp.log(jnp.diagonal(L)))
+
+
+def test_cholesky_log_round_trip_gradient_and_fit():
+    from jaxslam.tuning.params import ParamSpec, forward, inverse
+
+    rng = np.random.default_rng(5)
+    spec = ParamSpec("cov", (3, 3), "cholesky_log")
+    assert spec.size == 6 and spec.u_shape == (6,)
+    # u -> Sigma is SPD and inverts exactly; Sigma -> u -> Sigma too
+    for _ in range(5):
+        u = rng.normal(scale=2.0, size=6)
+        S = np.asarray(forward(spec, jnp.asarray(u)))
+        assert np.array_equal(S, S.T) and np.min(np.linalg.eigvalsh(S)) > 0
+        np.testing.assert_allclose(inverse(spec, S), u, rtol=0, atol=1e-12)
+    A = rng.normal(size=(3, 3))
+    S0 = A @ A.T + 0.1 * np.eye(3)
+    np.testing.assert_allclose(np.asarray(forward(spec, jnp.asarray(inverse(spec, S0)))), S0, rtol=1e-13)
+    # the factor has a positive diagonal: the u of S0 is the numpy Cholesky factor's
+    L = np.linalg.cholesky(S0)
+    r, c = np.tril_indices(3)
+    np.testing.assert_allclose(inverse(spec, S0), np.where(r == c, np.log(L[r, c]), L[r, c]), atol=1e-14)
+    with pytest.raises(ValueError, match="positive definite"):
+        inverse(spec, np.diag([1.0, -1.0, 1.0]))
+    with pytest.raises(ValueError, match="symmetric"):
+        inverse(spec, S0 + np.triu(np.ones((3, 3)), 1))
+    # Jacobian of u -> Sigma against central differences (jacfwd == jacrev)
+    u = jnp.asarray(rng.normal(size=6))
+    Jf = np.asarray(jax.jacfwd(lambda v: forward(spec, v))(u))
+    Jr = np.asarray(jax.jacrev(lambda v: forward(spec, v))(u))
+    np.testing.assert_allclose(Jf, Jr, rtol=1e-14, atol=1e-14)
+    h = 1e-5
+    for i in range(6):
+        e = np.zeros(6)
+        e[i] = h
+        fd = (np.asarray(forward(spec, u + e)) - np.asarray(forward(spec, u - e))) / (2 * h)
+        np.testing.assert_allclose(Jf[..., i], fd, rtol=1e-8, atol=1e-9)
+    # no overflow / NaN gradient from a large off-diagonal entry (double where)
+    big = jnp.array([0.0, 800.0, 0.0, 0.0, 0.0, 0.0])
+    assert np.all(np.isfinite(np.asarray(jax.jacfwd(lambda v: forward(spec, v))(big))))
+    # a TunableSet with a covariance block: labels, reported coordinates (entries of L), and a
+    # fit that recovers the closed-form maximum-likelihood covariance (the sample covariance)
+    ts = TunableSet.from_keys([], [spec])
+    assert ts.labels() == ["cov[L0,0]", "cov[L1,0]", "cov[L1,1]", "cov[L2,0]", "cov[L2,1]", "cov[L2,2]"]
+    samples = rng.multivariate_normal(np.zeros(3), S0, size=400)
+    S_ml = samples.T @ samples / samples.shape[0]
+    r_opt = optimize.minimize(_gauss_nll, np.zeros(6), (ts, jnp.asarray(samples)), "bfgs", tol=1e-10)
+    assert r_opt.converged, r_opt.message
+    S_fit = np.asarray(ts.physical(jnp.asarray(r_opt.x))["cov"])
+    np.testing.assert_allclose(S_fit, S_ml, rtol=1e-5, atol=1e-6 * np.max(np.abs(S_ml)))
+    np.testing.assert_allclose(
+        np.asarray(ts.physical_flat(jnp.asarray(r_opt.x))), np.linalg.cholesky(S_ml)[r, c], rtol=1e-5, atol=1e-6
+    )
+
+
+# ---- Laplace 1-sigma against the Monte Carlo spread of fitted values ------------------------
+MC_KEYS = ("gnss.primary.sigma_horizontal", "gnss.secondary.sigma_horizontal", "gnss.primary.lever_arm_frd")
+MC_RUNS = 32
+
+
+def test_hessian_sigma_matches_monte_carlo_spread():
+    """32 simulated missions (one truth, independent sensor noise): fit the two horizontal GNSS
+    sigmas and the primary lever arm by maximum likelihood on each, and compare the standard
+    deviation of the fitted values over the missions with the Hessian (Laplace) 1-sigma of
+    :func:`uncertainty.laplace` (Fisher information): within a factor 1.5 for every parameter
+    (the sample std of 32 values is known to ~13 %); the exact Hessian at one optimum agrees
+    with the Fisher information. The fits are Fisher-scoring steps started at the truth, a loop
+    over the missions through one compiled forward-mode pass (value, gradient, Fisher)."""
+    from jaxslam.tuning import uncertainty
+
+    sc = SimScenario(
+        duration_s=20.0, static_s=2.0,
+        survey=SurveyGeometry(leg_length_m=15.0, line_spacing_m=10.0, speed_ramp_s=4.0),
+        imu=ImuSpec(rate_hz=50.0),
+    )
+    res = simulate(noise_free(sc), seed=0)
+    cfg = Config()
+    ts = TunableSet.from_keys(MC_KEYS)
+    logs = [noisy_log(sc, res, 200 + i) for i in range(MC_RUNS)]
+    pb = ob.make_problem(logs, cfg, ts, "eskf")
+    single = [dataclasses.replace(pb, missions=(m,)) for m in pb.missions]
+    u0 = np.asarray(ts.initial(cfg))  # the truth: the simulated sensors are Config()'s
+
+    def scoring_step(U):  # Fisher scoring on every mission: one compiled pass for g and F
+        out = []
+        for u, p in zip(U, single):
+            _, g, F = ob.value_grad_fisher(jnp.asarray(u), p)
+            out.append((np.asarray(g), np.asarray(F)))
+        return out
+
+    U = np.tile(u0, (MC_RUNS, 1))
+    for _ in range(6):
+        U = U - np.stack([np.linalg.solve(F, g) for g, F in scoring_step(U)])
+    # converged: the Newton decrement g^T F^-1 g (the NLL left to gain) is negligible
+    decrement = np.array([g @ np.linalg.solve(F, g) for g, F in scoring_step(U)])
+    assert np.all(decrement < 1e-6), decrement  # i.e. within 1e-3 sigma of each optimum
+    X = np.stack([np.asarray(ts.physical_flat(jnp.asarray(u))) for u in U])
+    # the library's Laplace 1-sigma, at the optima of four of the missions
+    sig = np.stack([uncertainty.laplace(single[k], U[k]).sigma for k in range(4)])
+    # the exact Hessian (observed information) at one optimum: the same curvature to ~25 %
+    sig_h = uncertainty.laplace(single[0], U[0], curvature="hessian").sigma
+    np.testing.assert_allclose(sig_h, sig[0], rtol=0.25)
+    assert np.all(np.abs(sig / sig.mean(axis=0) - 1) < 0.2), sig  # it barely varies
+    spread = X.std(axis=0, ddof=1)
+    ratio = spread / sig.mean(axis=0)
+    print("MC std", spread, "Laplace 1-sigma", sig.mean(axis=0), "ratio", ratio)
+    assert np.all((ratio > 1 / 1.5) & (ratio < 1.5)), (ts.labels(), ratio)
+    # and the fits are unbiased: the mean over the missions within 3 standard errors of truth
+    truth = np.asarray(ts.physical_flat(jnp.asarray(u0)))
+    assert np.all(np.abs(X.mean(axis=0) - truth) < 3 * spread / np.sqrt(MC_RUNS)), (X.mean(axis=0), truth)

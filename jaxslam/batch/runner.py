@@ -212,10 +212,10 @@ def reprocess_mission(
     timings["filter"] = time.perf_counter() - t0
     smoothed = None
     if smooth:
-        from jaxslam.smoother.mission import smooth_log
+        from jaxslam.smoother.mission import smooth_log_configured
 
         t0 = time.perf_counter()
-        smoothed = smooth_log(mission_log, cfg, sol)
+        smoothed = smooth_log_configured(mission_log, cfg, sol)
         timings["smoother"] = time.perf_counter() - t0
     label = os.fspath(mission) if mission_label is None else mission_label
     return write_outputs(

@@ -25,9 +25,9 @@ def add_common_arguments(p: argparse.ArgumentParser, out_help: str) -> None:
     p.add_argument("-o", "--output", metavar="OUT.yaml", required=True, help=out_help)
     p.add_argument("--filter", choices=("eskf", "ukfm"), default="eskf", help="filter (default: eskf)")
     p.add_argument(
-        "--method", default="bfgs",
-        choices=("bfgs", "lbfgsb", "adam", "lbfgs", "newton", "nelder-mead"),
-        help="optimiser (default: optimistix BFGS)",
+        "--method", default=None,
+        choices=("scoring", "bfgs", "lbfgsb", "adam", "lbfgs", "newton", "nelder-mead"),
+        help="optimiser (default: Fisher scoring for --objective nll, optimistix BFGS for nis)",
     )
     p.add_argument("--maxiter", type=int, default=200, help="iteration limit (default 200)")
 

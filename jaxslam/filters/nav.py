@@ -20,11 +20,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Float
 
 from jaxslam.filters.eskf import FilterState, UpdateResult
 from jaxslam.models import gnss as gnss_model
-from jaxslam.models import ins
+from jaxslam.models import ins  # noqa: F401 (annotations)
 
 __all__ = ["GnssParams", "NavFilterParams", "FilterCore", "step", "run", "RunOutput"]
 

@@ -582,6 +582,8 @@ def write_outputs(
                 "iterations": smoothed.iterations,
                 "result": smoothed.result,
                 "seconds": smoothed.seconds,
+                "mode": "batch" if smoothed.windows is None else "fixed_lag",
+                "windows": smoothed.windows,
             }
         if share:
             from jaxslam.report.html import write_html_report

@@ -9,6 +9,10 @@
   enough between two fixes (heading = course, i.e. sideslip assumed small; the yaw sigma is at
   least ``min_course_sigma_deg`` to cover sideslip/crab so the filter stays consistent while it
   converges).
+* Two antennas whose configured body baseline is degenerate (horizontal length below
+  ``min_baseline_m``, e.g. lever arms set to zero before ``jaxslam calibrate``): the baseline
+  cannot give a heading, so the GNSS-course alignment of the primary antenna is used instead
+  and a warning says so (``method = "gnss_course"``).
 
 The initial covariance combines the configured sigmas with what the data support: the levelling
 error from the accelerometer bias uncertainty (``sigma_ba / g``) and the spread of the
@@ -18,12 +22,15 @@ specific force in the window, the baseline heading error from the antenna sigmas
 from __future__ import annotations
 
 import dataclasses
+import logging
 
 import numpy as np
 
 from jaxslam.lie import euler as _euler
 
 __all__ = ["Alignment", "AlignmentError", "level", "align"]
+
+log = logging.getLogger("jaxslam.alignment")
 
 
 class AlignmentError(ValueError):
@@ -69,11 +76,14 @@ def align(
     gravity: float,
     min_move_m: float = 5.0,
     min_course_sigma_deg: float = 10.0,
+    min_baseline_m: float = 0.05,
 ) -> Alignment:
     """Align from IMU (stamps (N,), specific force (N, 3) FRD) and GNSS fixes per antenna
     ``(stamp_ns (M,), y_ned (M, 3))`` (antenna 0 = primary), lever arms (A, 3) FRD.
 
-    Angles in rad, distances in m. Raises :class:`AlignmentError` with the reason."""
+    Angles in rad, distances in m. A body baseline ``l_2 - l_1`` shorter than ``min_baseline_m``
+    horizontally falls back to the GNSS course (logged). Raises :class:`AlignmentError` with the
+    reason."""
     t = np.asarray(imu_stamp_ns, dtype=np.int64)
     if t.size < 3:
         raise AlignmentError("fewer than 3 IMU samples")
@@ -88,7 +98,18 @@ def align(
     sig_yaw = max(sigma_yaw, np.deg2rad(min_course_sigma_deg))  # course alignment
     v0 = np.zeros(3)
 
-    if len(fixes) > 1 and fixes[1][0].size > 0:
+    two = len(fixes) > 1 and fixes[1][0].size > 0
+    if two:
+        base_cfg = np.asarray(lever_arms[1], float) - np.asarray(lever_arms[0], float)
+        if np.hypot(base_cfg[0], base_cfg[1]) < min_baseline_m:
+            log.warning(
+                "the configured antenna baseline (secondary minus primary lever arm) is %.3f m "
+                "horizontally, below %.3f m: no dual-antenna heading; aligning the heading from "
+                "the GNSS course of the primary antenna instead",
+                float(np.hypot(base_cfg[0], base_cfg[1])), min_baseline_m,
+            )
+            two = False
+    if two:
         t2, y2 = fixes[1]
         common, i1, i2 = np.intersect1d(t1, t2, return_indices=True)
         ok = (common > earliest) & (common < t[-1])
@@ -109,8 +130,9 @@ def align(
                 found = (int(a), int(later[hit[0]]))
                 break
         if found is None:
+            why = "single-antenna" if len(fixes) < 2 else "course (antenna baseline too short)"
             raise AlignmentError(
-                "single-antenna in-motion alignment needs the vehicle to move "
+                f"{why} in-motion alignment needs the vehicle to move "
                 f"{min_move_m} m within 10 s; it never did"
             )
         a, b = found

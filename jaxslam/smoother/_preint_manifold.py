@@ -94,7 +94,6 @@ class ManifoldPreintegration(AbstractPreintegration):
         new_P = dP + dR @ xi_p
         new_V = dV + dR @ xi_v
 
-        I3 = jnp.eye(3, dtype=dP.dtype)
         Z3 = jnp.zeros((3, 3), dtype=dP.dtype)
         A = jnp.block(
             [

@@ -76,6 +76,7 @@ __all__ = [
     "MissionProblem",
     "smooth_mission",
     "smooth_mission_fixed_lag",
+    "smooth_log_configured",
     "mission_problem",
     "chain_marginals",
     "window_stats",
@@ -673,3 +674,13 @@ def smooth_log(log, cfg: Config, filt: NavSolution, fixed_lag: Optional[FixedLag
     if fixed_lag is not None:
         return smooth_mission_fixed_lag(cfg, prep, filt, fs0, fixed_lag)
     return smooth_mission(cfg, prep, filt, fs0, **kwargs)
+
+
+def smooth_log_configured(log, cfg: Config, filt: NavSolution) -> SmootherResult:
+    """:func:`smooth_log` as the ``smoother`` section of ``cfg`` says (``mode`` "batch" or
+    "fixed_lag" with its window and step; LM iterations per solve)."""
+    sm = cfg.smoother
+    solver = LevenbergMarquardt(max_iterations=sm.max_iterations)
+    if sm.mode == "fixed_lag":
+        return smooth_log(log, cfg, filt, FixedLag(sm.window_keyframes, sm.step_keyframes, solver))
+    return smooth_log(log, cfg, filt, solver=solver)

@@ -50,7 +50,7 @@ def calibrate(
     *,
     also: Sequence[str] = (),
     filter_type: str = "eskf",
-    method: str = "bfgs",
+    method: Optional[str] = None,
     extra_blocks: Sequence[ParamSpec] = (),
     extra_values: Optional[dict] = None,
     extra_term: Optional[Callable] = None,

@@ -12,6 +12,21 @@
 
 Several missions share one ``u``: the objective is the sum over missions (one configuration
 fitted to a fleet's logs). Gating is switched off (gate = inf) so the objectives are smooth.
+
+Derivatives are taken in **forward mode** (:func:`value_grad_fisher`: one ``jvp`` of the filter
+per parameter, ``vmap``-ed over the ``n`` basis tangents, so the filter's mean and covariance
+recursion runs once with ``n`` tangent copies). Tuning problems have few parameters (n <~ 30)
+and a long scan, the regime where reverse mode through ``lax.scan`` pays for storing or
+recomputing every step (measured on a 30 s, 200 Hz mission with 6 parameters: reverse 38x the
+filter's time, forward 4.6x, and a third less compilation). :data:`objective_fwdgrad` is the
+objective with a custom VJP that uses this forward-mode gradient, so reverse-mode optimisers
+(optimistix, jaxopt, optax) get it without tracing the scan backwards.
+
+The same pass gives the **Fisher information** of the innovation likelihood (Gupta and Mehra
+1974, "Maximum likelihood identification of dynamic systems", eq. 4.25 / Schweppe's form):
+``I_ij = sum_k dnu_k/di^T S_k^-1 dnu_k/dj + 1/2 tr(S_k^-1 dS_k/di S_k^-1 dS_k/dj)`` over the
+accepted updates; first derivatives only, positive semi-definite, asymptotically the Hessian of
+the NLL at the optimum. :mod:`jaxslam.tuning.uncertainty` uses it for the Laplace 1-sigma.
 """
 
 from __future__ import annotations
@@ -39,6 +54,9 @@ __all__ = [
     "make_problem",
     "objective",
     "value_and_grad",
+    "value_grad_fisher",
+    "objective_fwdgrad",
+    "observed_hessian",
     "run_mission",
     "nis_statistics",
     "OBJECTIVES",
@@ -51,13 +69,15 @@ OBJECTIVES = ("nll", "nis")
 
 class MissionData(eqx.Module):
     """One prepared mission (pytree): timeline arrays, filter parameters from the configuration
-    (gating off), initial state and initial sigmas (15,)."""
+    (gating off), initial state and initial sigmas (15,); per measurement stream its degrees
+    of freedom and name (``gnss_primary``, ``gnss_secondary`` or ``gnss_heading``)."""
 
     arrays: dict
     params: nav.NavFilterParams
     fs0: FilterState
     sigmas0: Float[Array, "15"]
     dofs: tuple[int, ...] = eqx.field(static=True)
+    streams: tuple[str, ...] = eqx.field(static=True, default=())
 
 
 class Problem(eqx.Module):
@@ -76,6 +96,10 @@ class Problem(eqx.Module):
 def mission_data(log: MissionLog, cfg: Config, core: nav.FilterCore) -> MissionData:
     """Prepare ``log`` once (alignment, timeline) for repeated objective evaluations."""
     prep = pipeline.prepare(log, cfg)
+    if cfg.gnss.mode == "positions" and cfg.gnss.sigma_heading_deg is None:
+        # the heading sigma is unused in mode "positions": give one so nav_params does not derive
+        # it from the antenna baseline, which is zero when calibration starts from zero lever arms
+        cfg = dataclasses.replace(cfg, gnss=dataclasses.replace(cfg.gnss, sigma_heading_deg=1.0))
     params = pipeline.nav_params(cfg, prep)
     params = dataclasses.replace(
         params, gate_pos=jnp.asarray(jnp.inf), gate_heading=jnp.asarray(jnp.inf)
@@ -88,13 +112,17 @@ def mission_data(log: MissionLog, cfg: Config, core: nav.FilterCore) -> MissionD
         deferred=deferred,
     )
     arrays = {k: jnp.asarray(v) for k, v in prep.timeline.arrays().items()}
-    dofs = (3, 1) if cfg.gnss.mode == "position_heading" else (3,) * len(prep.roles)
+    if cfg.gnss.mode == "position_heading":
+        dofs, streams = (3, 1), (prep.roles[0], "gnss_heading")
+    else:
+        dofs, streams = (3,) * len(prep.roles), tuple(prep.roles)
     return MissionData(
         arrays=arrays,
         params=params,
         fs0=fs0,
         sigmas0=jnp.asarray(prep.alignment.sigmas, dtype=float),
         dofs=dofs,
+        streams=streams,
     )
 
 
@@ -150,18 +178,138 @@ def _nis_objective(out: nav.RunOutput, dofs: tuple[int, ...]) -> Array:
     return total
 
 
+def _mission_groups(missions) -> list[list[MissionData]]:
+    """Missions grouped by pytree structure and leaf shapes (same length, same streams):
+    each group is evaluated by one ``lax.map`` over its stacked missions, so the filter is
+    compiled once per group, not once per mission."""
+    groups: dict = {}
+    for m in missions:
+        leaves, treedef = jax.tree_util.tree_flatten(m)
+        key = (treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
+        groups.setdefault(key, []).append(m)
+    return list(groups.values())
+
+
+def _one_mission(problem: Problem, m: MissionData, u):
+    out = run_mission(problem, m, u)
+    if problem.kind == "nll":
+        value = -out.loglik
+    else:
+        value = _nis_objective(out, m.dofs)
+    innov = [(d.innovation, d.S, jnp.logical_and(d.accepted, d.attempted)) for d in out.diag]
+    return value, innov
+
+
+def _objective_and_innovations(u, problem: Problem):
+    """The objective (without ``problem.extra``) and, per mission group and stream, the
+    updates' innovations (..., d), covariances (..., d, d) and acceptance (...,)."""
+    total = 0.0
+    innov = []
+    for group in _mission_groups(problem.missions):
+        if len(group) == 1:
+            value, parts = _one_mission(problem, group[0], u)
+        else:
+            stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *group)
+            values, parts = jax.lax.map(lambda m: _one_mission(problem, m, u), stacked)
+            value = jnp.sum(values)
+        total = total + value
+        innov.extend(parts)
+    return total, innov
+
+
 def objective(u: Float[Array, " n"], problem: Problem) -> Float[Array, ""]:
     """The objective of ``problem`` at ``u``, summed over its missions."""
-    total = 0.0
-    for m in problem.missions:
-        out = run_mission(problem, m, u)
-        if problem.kind == "nll":
-            total = total - out.loglik
-        else:
-            total = total + _nis_objective(out, m.dofs)
+    total, _ = _objective_and_innovations(u, problem)
     if problem.extra is not None:
         total = total + problem.extra(problem.tunable.physical(u))
     return problem.scale * total
+
+
+def _fisher_of_stream(S, w, dnu, dS) -> Array:
+    """Fisher information (n, n) of one stream's updates from the tangents ``dnu`` (n, ..., d),
+    ``dS`` (n, ..., d, d) (see module docstring); ``w`` (...,) selects the accepted updates."""
+    n, d = dnu.shape[0], S.shape[-1]
+    S, w = S.reshape(-1, d, d), w.reshape(-1)
+    dnu, dS = dnu.reshape(n, -1, d), dS.reshape(n, -1, d, d)
+    Sinv = jnp.linalg.inv(jnp.where(w[:, None, None], S, jnp.eye(d, dtype=S.dtype)))
+    wf = w.astype(S.dtype)
+    a = jnp.einsum("kde,ike->ikd", Sinv, dnu)
+    f1 = jnp.einsum("ikd,jkd,k->ij", dnu, a, wf)
+    M = jnp.einsum("kde,ikef->ikdf", Sinv, dS)
+    f2 = 0.5 * jnp.einsum("ikde,jked,k->ij", M, M, wf)
+    return f1 + f2
+
+
+def _value_grad_fisher(u: Float[Array, " n"], problem: Problem):
+    """``(objective, gradient (n,), Fisher information (n, n))`` of ``problem`` at ``u``, all
+    from one forward-mode pass (see module docstring), times ``problem.scale``. The Fisher
+    information is that of the innovation likelihood (meaningful for ``kind="nll"``); an
+    ``extra`` term adds its exact Hessian."""
+    n = u.shape[0]
+
+    def f(v):
+        return _objective_and_innovations(v, problem)
+
+    def one(t):
+        return jax.jvp(f, (u,), (t,))
+
+    (val, innov), (dval, dinnov) = jax.vmap(one)(jnp.eye(n, dtype=u.dtype))
+    val = val[0]
+    fisher = jnp.zeros((n, n), dtype=u.dtype)
+    for (_, S, w), (dnu, dS, _) in zip(innov, dinnov):
+        fisher = fisher + _fisher_of_stream(S[0], w[0], dnu, dS)
+    if problem.extra is not None:
+        g_extra = lambda v: problem.extra(problem.tunable.physical(v))  # noqa: E731
+        v_e, d_e = jax.value_and_grad(g_extra)(u)
+        val, dval = val + v_e, dval + d_e
+        fisher = fisher + jax.hessian(g_extra)(u)
+    s = problem.scale
+    return s * val, s * dval, s * fisher
+
+
+value_grad_fisher = eqx.filter_jit(_value_grad_fisher)
+
+
+def _value_and_grad_fwd(u, problem):
+    """``(objective, gradient)`` of ``problem`` at ``u`` (forward mode)."""
+    v, g, _ = _value_grad_fisher(u, problem)
+    return v, g
+
+
+def value_and_grad(u: Float[Array, " n"], problem: Problem):
+    """``(objective, gradient)`` of ``problem`` at ``u`` (forward mode; the compiled
+    :func:`value_grad_fisher`, shared with the uncertainty pass)."""
+    v, g, _ = value_grad_fisher(u, problem)
+    return v, g
+
+
+@jax.custom_vjp
+def objective_fwdgrad(u: Float[Array, " n"], problem: Problem) -> Float[Array, ""]:
+    """:func:`objective` whose reverse-mode derivative (``jax.grad``, what optimistix, jaxopt
+    and optax take) is computed in forward mode (see module docstring). Not forward-mode
+    differentiable itself (use :func:`objective` for ``jax.jvp`` / ``jax.hessian``)."""
+    return objective(u, problem)
+
+
+def _objective_fwdgrad_fwd(u, problem):
+    v, g = _value_and_grad_fwd(u, problem)
+    return v, g
+
+
+def _objective_fwdgrad_bwd(g, ct):
+    return ct * g, None
+
+
+objective_fwdgrad.defvjp(_objective_fwdgrad_fwd, _objective_fwdgrad_bwd)
+
+
+def _observed_hessian(u, problem):
+    """Exact Hessian (n, n) of :func:`objective` at ``u`` (forward over forward mode; compiles
+    the filter with n^2 tangents: several times slower to compile than the Fisher pass)."""
+    return jax.jacfwd(lambda v: _value_and_grad_fwd(v, problem)[1])(u)
+
+
+observed_hessian = eqx.filter_jit(_observed_hessian)
 
 
 def n_measurements(problem: Problem) -> int:
@@ -181,4 +329,4 @@ def scaled(problem: Problem) -> Problem:
 
 
 objective_jit = eqx.filter_jit(objective)
-value_and_grad = eqx.filter_jit(jax.value_and_grad(objective))
+

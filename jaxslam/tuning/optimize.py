@@ -8,7 +8,13 @@ Methods:
 * ``"lbfgs"``    optax L-BFGS with zoom line search;
 * ``"newton"``   damped saddle-free Newton (``|H|`` through its eigenvalues, step halving);
   few-parameter problems; a pure function (:func:`newton`) that ``vmap`` batches over missions;
-* ``"nelder-mead"`` scipy's derivative-free simplex (the baseline of the benchmark).
+* ``"nelder-mead"`` scipy's derivative-free simplex (the baseline of the benchmark);
+* ``"scoring"``  Fisher scoring with Levenberg-Marquardt damping (:func:`minimize_scoring`), for
+  the innovation NLL of a tuning :class:`~jaxslam.tuning.objectives.Problem` only: each step
+  solves ``(I + lambda diag I) d = -g`` with the Fisher information ``I`` from the same
+  forward-mode pass as the gradient (Gupta and Mehra 1974's "modified Newton-Raphson"), so it
+  converges in a handful of iterations where BFGS needs tens to hundreds. The default of
+  :func:`fit` for ``objective="nll"``.
 
 Every driver returns an :class:`OptResult` with the convergence history (objective at every
 evaluation the solver made), ``converged`` and a message that says why not when it did not.
@@ -31,11 +37,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["OptResult", "TuningResult", "METHODS", "minimize", "minimize_restarts", "newton", "fit", "nis_summary"]
+__all__ = [
+    "OptResult", "TuningResult", "METHODS", "minimize", "minimize_restarts", "minimize_scoring",
+    "newton", "forward_value_and_grad", "fit", "nis_summary",
+]
 
 log = logging.getLogger("jaxslam.tuning")
 
-METHODS = ("bfgs", "lbfgsb", "adam", "lbfgs", "newton", "nelder-mead")
+METHODS = ("scoring", "bfgs", "lbfgsb", "adam", "lbfgs", "newton", "nelder-mead")
 
 
 @dataclasses.dataclass
@@ -149,12 +158,27 @@ def _optax(f, x0, args, maxiter, tol, method="adam", learning_rate=0.05, **_):
     return np.asarray(u), ok, it, msg
 
 
+def forward_value_and_grad(f: Callable) -> Callable:
+    """``(u, args) -> (f(u, args), grad_u f)`` in forward mode: one ``jvp`` per parameter,
+    ``vmap``-ed over the basis tangents (the primal runs once). For few parameters and long
+    scans (the tuning objectives) this is much cheaper than reverse mode."""
+
+    def vg(u, args):
+        eye = jnp.eye(u.shape[0], dtype=u.dtype)
+        vals, ders = jax.vmap(lambda t: jax.jvp(lambda v: f(v, args), (u,), (t,)))(eye)
+        return vals[0], ders
+
+    return vg
+
+
 def newton(f: Callable, u0, args, steps: int = 8, floor: float = 1e-8):
     """Damped saddle-free Newton: ``d = -V |Lambda|^-1 V^T g`` (eigenvalues floored at
     ``floor * max|lambda|``), then the best of ``u + d, u + d/2, u + d/4, u`` (never uphill).
-    Pure and fixed-length (``lax.scan``), so ``jax.vmap`` batches it. Returns ``(u, f(u), |g|)``."""
-    vg = jax.value_and_grad(f)
-    hess = jax.hessian(f)
+    Pure and fixed-length (``lax.scan``), so ``jax.vmap`` batches it. Returns ``(u, f(u), |g|)``.
+    Gradient and Hessian in forward mode (few parameters); ``f`` must be forward-mode
+    differentiable (e.g. :func:`jaxslam.tuning.objectives.objective`)."""
+    vg = forward_value_and_grad(f)
+    hess = jax.jacfwd(lambda u, a: vg(u, a)[1])
 
     def body(u, _):
         v, g = vg(u, args)
@@ -223,11 +247,16 @@ def minimize(
     tol: float = 1e-6,
     bounds: Optional[tuple] = None,
     learning_rate: float = 0.05,
+    evaluate: Optional[Callable] = None,
 ) -> OptResult:
     """Minimise ``f(u, args)`` from ``x0`` with the driver ``method`` (see module docstring).
 
     ``tol``: relative/absolute step and objective tolerance (BFGS), gradient tolerance (the
-    others). A run that stops without meeting it has ``converged = False`` and logs a warning."""
+    others). A run that stops without meeting it has ``converged = False`` and logs a warning.
+    ``evaluate(x) -> float``: how the objective at the result is computed (default: ``f``
+    compiled once more); the tuning driver passes its NIS pass, which it compiles anyway."""
+    if method == "scoring":
+        raise ValueError("'scoring' needs a tuning Problem: use minimize_scoring() or fit()")
     if method not in _DRIVERS:
         raise ValueError(f"unknown optimiser {method!r}: choose one of {', '.join(METHODS)}")
     _HISTORY.clear()
@@ -237,7 +266,7 @@ def minimize(
     )
     seconds = time.perf_counter() - t0
     hist = list(_HISTORY)
-    fun = float(eqx.filter_jit(f)(jnp.asarray(x), args))
+    fun = float(evaluate(x)) if evaluate is not None else float(eqx.filter_jit(f)(jnp.asarray(x), args))
     if not ok:
         log.warning("%s did not converge: %s", method, msg)
     return OptResult(
@@ -251,9 +280,15 @@ def minimize_restarts(
 ) -> OptResult:
     """:func:`minimize` from every initial point in ``x0s``; the best (lowest objective) result,
     with every start's ``(x0, fun, converged)`` in ``restarts``."""
+    return _best_of_starts(x0s, lambda x0: minimize(f, x0, args, method, **kw))
+
+
+def _best_of_starts(x0s: Sequence, run: Callable) -> OptResult:
+    """``run(x0)`` for every start; the lowest finite objective, with every start's
+    ``(x0, fun, converged)`` in ``restarts`` and the summed seconds."""
     best, runs, seconds = None, [], 0.0
     for x0 in x0s:
-        r = minimize(f, x0, args, method, **kw)
+        r = run(x0)
         seconds += r.seconds
         runs.append((np.asarray(x0, dtype=float), r.fun, r.converged))
         if best is None or (np.isfinite(r.fun) and r.fun < best.fun):
@@ -263,11 +298,87 @@ def minimize_restarts(
     return best
 
 
+def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3):
+    """One Fisher-scoring run from ``u0`` on the (unscaled) ``problem``: see
+    :func:`minimize_scoring`. Returns ``(u, f, converged, iterations, message)``."""
+    from jaxslam.tuning.objectives import value_grad_fisher
+
+    def evaluate(u):
+        v, g, F = value_grad_fisher(jnp.asarray(u), problem)
+        v = float(v)
+        _HISTORY.append(v)
+        log.info("evaluation %d: objective %.9g", len(_HISTORY), v)
+        return v, np.asarray(g), 0.5 * (np.asarray(F) + np.asarray(F).T)
+
+    def solve(A, b):
+        try:
+            return np.linalg.solve(A, b)
+        except np.linalg.LinAlgError:
+            return np.linalg.lstsq(A, b, rcond=None)[0]
+
+    u = np.asarray(u0, dtype=float)
+    v, g, F = evaluate(u)
+    if not (np.isfinite(v) and np.all(np.isfinite(g)) and np.all(np.isfinite(F))):
+        return u, v, False, 0, "the objective or its derivatives are not finite at the start"
+    lam = lambda0
+    for it in range(1, maxiter + 1):
+        d_scale = np.maximum(np.diag(F), 1e-12 * max(float(np.max(np.diag(F))), 1e-300))
+        floor = np.diag(1e-12 * d_scale)
+        decrement = 0.5 * float(g @ solve(F + floor, g))  # expected NLL decrease of a full step
+        if decrement < tol:
+            return u, v, True, it - 1, "converged"
+        while True:
+            d = -solve(F + lam * np.diag(d_scale) + floor, g)
+            vn, gn, Fn = evaluate(u + d)
+            if np.isfinite(vn) and vn <= v and np.all(np.isfinite(gn)) and np.all(np.isfinite(Fn)):
+                lam = max(lam / 10.0, 1e-12)
+                break
+            lam *= 10.0
+            if lam > 1e10:
+                return u, v, False, it, (
+                    f"Fisher scoring found no descent step (damping {lam:.1g}); the objective is "
+                    "flat or not smooth here"
+                )
+        # a barely damped step that changed nothing measurable: at the optimum up to rounding
+        converged_f = lam <= lambda0 and abs(v - vn) < 1e-3 * tol
+        u, v, g, F = u + d, vn, gn, Fn
+        if converged_f:
+            return u, v, True, it, "converged (no further decrease)"
+    return u, v, False, maxiter, f"Fisher scoring: Newton decrement {decrement:.3g} > tol {tol:g} after {maxiter} steps"
+
+
+def minimize_scoring(problem, x0s: Sequence, *, maxiter: int = 50, tol: float = 1e-6) -> OptResult:
+    """Minimise the innovation NLL of ``problem`` (``kind="nll"``) by damped Fisher scoring from
+    every start in ``x0s``; the best result (the other starts in ``restarts``).
+
+    Step: ``d = -(I + lambda diag(I))^-1 g`` with the Fisher information ``I`` and gradient
+    ``g`` of the unscaled NLL (one forward-mode pass per evaluation), ``lambda`` divided by 10
+    after a step that lowers the NLL and multiplied by 10 (re-solving) otherwise. Converged when
+    the Newton decrement ``g^T I^-1 g / 2`` (the NLL, in nats, a full step is expected to gain)
+    is below ``tol``."""
+    if problem.kind != "nll":
+        raise ValueError("Fisher scoring needs the innovation NLL (objective 'nll'); use bfgs for 'nis'")
+    problem = dataclasses.replace(problem, scale=1.0)
+
+    def run(x0) -> OptResult:
+        _HISTORY.clear()
+        t0 = time.perf_counter()
+        u, fun, ok, nit, msg = _scoring_one(problem, x0, maxiter, tol)
+        if not ok:
+            log.warning("scoring did not converge: %s", msg)
+        return OptResult(
+            x=np.asarray(u), fun=float(fun), converged=ok, n_iter=nit, n_eval=len(_HISTORY),
+            history=list(_HISTORY), message=msg, seconds=time.perf_counter() - t0, method="scoring",
+        )
+
+    return _best_of_starts(x0s, run)
+
+
 # ---- the tuning driver: missions + configuration -> fitted configuration ---------------------
 @dataclasses.dataclass
 class TuningResult:
     """Everything ``tune`` / ``calibrate`` report. ``nis_before`` / ``nis_after``: per stream
-    name, (count, mean NIS, dof) on the first mission... summed over missions."""
+    name, the NIS statistics of :func:`nis_summary` pooled over the missions."""
 
     config: object  # fitted jaxslam.config.Config
     labels: list
@@ -288,29 +399,49 @@ class TuningResult:
 
 
 def nis_summary(problem, u) -> dict:
-    """Per stream (``stream0``, ``stream1``, ...): count, mean NIS, dof, and the two-sided 95 %
-    band of the mean NIS, pooled over the missions of ``problem``."""
+    """Per measurement stream NIS statistics (see :func:`_nis_and_objective`)."""
+    return _nis_and_objective(problem, u)[0]
+
+
+def _nis_and_objective(problem, u) -> tuple[dict, float]:
+    """Per measurement stream (named as in ``summary.json``: ``gnss_primary``, ...), pooled over
+    the missions of ``problem``: count of updates, mean NIS, dof, the two-sided 95 % band of the
+    mean NIS (``chi2(count dof) / count``) and whether the mean lies inside (``in_band``), the
+    95 % band of one NIS value (``band95_single``) and the fraction of updates inside it
+    (``fraction_in_95_band``, 0.95 for a consistent filter)."""
     from scipy.stats import chi2
 
-    from jaxslam.tuning.objectives import nis_statistics, run_mission
+    from jaxslam.tuning.objectives import _nis_objective
 
     acc: dict = {}
-    for m in problem.missions:
-        out = _run_jit(problem, m, jnp.asarray(u))
-        for j, (n, mean, _) in enumerate(nis_statistics(out)):
-            c, s = acc.get(j, (0.0, 0.0))
-            acc[j] = (c + float(n), s + float(n) * float(mean))
+    total = 0.0
+    base = dataclasses.replace(problem, scale=1.0)  # one compilation for scaled and unscaled
+    for m in base.missions:
+        out = _run_jit(base, m, jnp.asarray(u))
+        total += -float(out.loglik) if problem.kind == "nll" else float(_nis_objective(out, m.dofs))
+        for j, d in enumerate(out.diag):
+            w = np.asarray(d.accepted) & np.asarray(d.attempted)
+            nis = np.asarray(d.nis)[w]
+            acc.setdefault(j, []).append(nis)
+    m0 = problem.missions[0]
     res = {}
-    for j, (c, s) in acc.items():
-        dof = problem.missions[0].dofs[j]
-        k = max(c, 1.0) * dof
-        lo, hi = chi2.ppf([0.025, 0.975], k) / max(c, 1.0)
-        mean = s / c if c else float("nan")
-        res[f"stream{j}"] = {
+    for j, parts in acc.items():
+        nis = np.concatenate(parts)
+        c = nis.size
+        dof = m0.dofs[j]
+        name = m0.streams[j] if j < len(m0.streams) else f"stream{j}"
+        lo, hi = chi2.ppf([0.025, 0.975], max(c, 1) * dof) / max(c, 1)
+        lo1, hi1 = chi2.ppf([0.025, 0.975], dof)
+        mean = float(nis.mean()) if c else float("nan")
+        frac = float(np.mean((nis >= lo1) & (nis <= hi1))) if c else float("nan")
+        res[name] = {
             "count": int(c), "mean_nis": mean, "dof": dof, "band95": [float(lo), float(hi)],
-            "in_band": bool(lo <= mean <= hi),
+            "in_band": bool(lo <= mean <= hi), "band95_single": [float(lo1), float(hi1)],
+            "fraction_in_95_band": frac,
         }
-    return res
+    if problem.extra is not None:
+        total += float(problem.extra(problem.tunable.physical(jnp.asarray(u))))
+    return res, problem.scale * total
 
 
 @eqx.filter_jit
@@ -327,7 +458,7 @@ def fit(
     *,
     filter_type: str = "eskf",
     objective: str = "nll",
-    method: str = "bfgs",
+    method: Optional[str] = None,
     extra_blocks: Sequence = (),
     extra_values: Optional[dict] = None,
     extra_term: Optional[Callable] = None,
@@ -338,8 +469,9 @@ def fit(
 ) -> TuningResult:
     """Fit the configuration keys ``keys`` (and ``extra_blocks``) to ``logs``.
 
-    ``starts``: additional initial configurations (restarts); the configuration's own values are
-    always the first start. Returns the fitted configuration, per-parameter initial / fitted /
+    ``method``: a name of :data:`METHODS`; default ``"scoring"`` for the NLL, ``"bfgs"`` for the
+    NIS objective. ``starts``: additional initial configurations (restarts); the configuration's
+    own values are always the first start. Returns the fitted configuration, per-parameter initial / fitted /
     1-sigma (1-sigma from the NLL's Hessian, also when the objective is ``"nis"``), objective and
     NIS statistics before and after."""
     from jaxslam.tuning import objectives as ob
@@ -351,11 +483,21 @@ def fit(
     problem = ob.make_problem(logs, cfg, ts, filter_type, objective, extra_term)
     u0 = ts.initial(cfg, extra_values)
     x0s = [u0] + [ts.initial(c, extra_values) for c in starts]
-    f_before = float(ob.objective_jit(jnp.asarray(u0), problem))
-    nis_before = nis_summary(problem, u0)
-    opt = minimize_restarts(ob.objective, x0s, ob.scaled(problem), method, maxiter=maxiter, tol=tol)
+    nis_before, f_before = _nis_and_objective(problem, u0)
+    if method is None:
+        method = "scoring" if objective == "nll" else "bfgs"
+    if method == "scoring":
+        opt = minimize_scoring(problem, x0s, maxiter=min(maxiter, 100), tol=tol)
+    else:
+        # reverse-mode drivers get the forward-mode gradient through a custom VJP; the Newton
+        # driver and Nelder-Mead take the plain objective (forward-differentiable / none)
+        f = ob.objective if method in ("newton", "nelder-mead") else ob.objective_fwdgrad
+        sp = ob.scaled(problem)
+        opt = minimize_restarts(
+            f, x0s, sp, method, maxiter=maxiter, tol=tol, evaluate=lambda x: _nis_and_objective(sp, x)[1]
+        )
     u = opt.x
-    nis_after = nis_summary(problem, u)
+    nis_after, f_after = _nis_and_objective(problem, u)
     un = None
     sigma = np.full(ts.size, np.nan)
     if uncertainty:
@@ -371,7 +513,7 @@ def fit(
         fitted=np.asarray(ts.physical_flat(jnp.asarray(u))),
         sigma=sigma,
         objective_before=f_before,
-        objective_after=float(ob.objective_jit(jnp.asarray(u), problem)),
+        objective_after=f_after,
         nis_before=nis_before,
         nis_after=nis_after,
         opt=opt,

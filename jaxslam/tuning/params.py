@@ -8,6 +8,16 @@ shape and the bijector from ``u`` to the physical value ``x``:
 * ``"log"``      ``x = exp(u)``                       scales (noise densities, sigmas), x > 0
 * ``"identity"`` ``x = u``                            lever arms (m, FRD), initial biases
 * ``"sigmoid"``  ``x = lo + (hi - lo) / (1 + e^-u)``  bounded by physics (GNSS latency, s)
+* ``"cholesky_log"`` a full covariance ``Sigma = L L^T`` (shape ``(n, n)``) from the
+  ``n (n + 1) / 2`` entries of its lower-triangular Cholesky factor in row-major order of
+  ``np.tril_indices(n)``, the diagonal log-parameterised: ``L_ii = exp(u_ii)``,
+  ``L_ij = u_ij`` (i > j). Every ``u`` gives a symmetric positive-definite ``Sigma`` and every
+  SPD ``Sigma`` has exactly one ``u`` (the Cholesky factor with a positive diagonal), so the
+  map is a bijection onto the SPD cone (Pinheiro and Bates 1996, "log-Cholesky").
+
+The *reported coordinates* of a block (:meth:`TunableSet.physical_flat`, what reports and the
+Laplace 1-sigma refer to) are an elementwise function of ``u``: the physical value itself for
+the elementwise bijectors, the entries of ``L`` for ``"cholesky_log"`` (labels ``key[Li,j]``).
 
 A :class:`TunableSet` (static, hashable) lays the chosen keys out in ``u``; ``physical(u)`` maps
 back to a dict of physical arrays, ``apply`` writes them into the filter inputs
@@ -37,13 +47,18 @@ __all__ = [
     "noise_keys",
     "forward",
     "inverse",
+    "coordinates",
+    "entry_bijectors",
 ]
+
+BIJECTORS = ("log", "identity", "sigmoid", "cholesky_log")
 
 
 @dataclasses.dataclass(frozen=True)
 class ParamSpec:
-    """One parameter block: config key, shape, bijector ("log" | "identity" | "sigmoid") and
-    the bounds of "sigmoid" (physical units)."""
+    """One parameter block: config key, physical shape (``(n, n)`` for "cholesky_log"), bijector
+    ("log" | "identity" | "sigmoid" | "cholesky_log") and the bounds of "sigmoid" (physical
+    units)."""
 
     key: str
     shape: tuple[int, ...] = ()
@@ -51,13 +66,62 @@ class ParamSpec:
     lower: float = -np.inf
     upper: float = np.inf
 
+    def __post_init__(self):
+        if self.bijector not in BIJECTORS:
+            raise ValueError(f"{self.key}: unknown bijector {self.bijector!r} (one of {BIJECTORS})")
+        if self.bijector == "cholesky_log" and (len(self.shape) != 2 or self.shape[0] != self.shape[1]):
+            raise ValueError(
+                f"{self.key}: a cholesky_log block needs a square shape (n, n), got {self.shape}"
+            )
+
     @property
     def size(self) -> int:
+        """Number of entries in ``u`` (``n (n + 1) / 2`` for "cholesky_log")."""
+        if self.bijector == "cholesky_log":
+            n = self.shape[0]
+            return n * (n + 1) // 2
         return int(np.prod(self.shape, dtype=int))
+
+    @property
+    def u_shape(self) -> tuple[int, ...]:
+        """Shape of the block's slice of ``u`` as :func:`forward` takes it."""
+        return (self.size,) if self.bijector == "cholesky_log" else self.shape
+
+
+def _cholesky_factor(n: int, u: Array) -> Array:
+    """(n, n) lower-triangular ``L`` from ``u`` (n (n + 1) / 2,): diagonal ``exp``."""
+    rows, cols = np.tril_indices(n)
+    return jnp.zeros((n, n), dtype=u.dtype).at[rows, cols].set(_tril_values(n, u))
+
+
+def _tril_values(n: int, u: Array) -> Array:
+    """Entries of ``L`` in ``np.tril_indices`` order: ``exp(u)`` on the diagonal, ``u`` below
+    (double ``where``: no overflow, no NaN gradient from a large off-diagonal ``u``)."""
+    rows, cols = np.tril_indices(n)
+    diag = jnp.asarray(rows == cols)
+    return jnp.where(diag, jnp.exp(jnp.where(diag, u, 0.0)), u)
+
+
+def coordinates(spec: ParamSpec, u: Array) -> Array:
+    """The block's reported coordinates, flat (elementwise in ``u``; see module docstring)."""
+    if spec.bijector == "cholesky_log":
+        return _tril_values(spec.shape[0], u)
+    return jnp.reshape(forward(spec, u), -1)
+
+
+def entry_bijectors(spec: ParamSpec) -> list[str]:
+    """The elementwise bijector from each entry of ``u`` to its reported coordinate."""
+    if spec.bijector == "cholesky_log":
+        rows, cols = np.tril_indices(spec.shape[0])
+        return ["log" if r == c else "identity" for r, c in zip(rows, cols)]
+    return [spec.bijector] * spec.size
 
 
 def forward(spec: ParamSpec, u: Array) -> Array:
-    """Unconstrained ``u`` -> physical value (see module docstring)."""
+    """Unconstrained ``u`` (shape ``spec.u_shape``) -> physical value (``spec.shape``)."""
+    if spec.bijector == "cholesky_log":
+        L = _cholesky_factor(spec.shape[0], u)
+        return L @ L.T
     if spec.bijector == "log":
         return jnp.exp(u)
     if spec.bijector == "identity":
@@ -81,6 +145,18 @@ def inverse(spec: ParamSpec, x) -> np.ndarray:
         if np.any(~((s > 0) & (s < 1))):
             raise ValueError(f"{spec.key}: {x} outside its bounds ({spec.lower}, {spec.upper})")
         return np.log(s) - np.log1p(-s)
+    if spec.bijector == "cholesky_log":
+        n = spec.shape[0]
+        ok = x.shape == (n, n) and bool(np.all(np.isfinite(x)))
+        if not ok or not np.allclose(x, x.T, rtol=1e-9, atol=1e-15 * np.max(np.abs(x), initial=0.0)):
+            raise ValueError(f"{spec.key}: a cholesky_log value must be a finite symmetric ({n}, {n}) matrix")
+        try:
+            L = np.linalg.cholesky(0.5 * (x + x.T))
+        except np.linalg.LinAlgError:
+            raise ValueError(f"{spec.key}: the covariance is not positive definite") from None
+        rows, cols = np.tril_indices(n)
+        v = L[rows, cols]
+        return np.where(rows == cols, np.log(np.where(rows == cols, v, 1.0)), v)
     raise ValueError(f"{spec.key}: unknown bijector {spec.bijector!r}")
 
 
@@ -192,11 +268,21 @@ class TunableSet:
         return out
 
     def labels(self) -> list[str]:
-        """One name per entry of ``u``: ``key`` or ``key[i]``."""
+        """One name per entry of ``u``: ``key``, ``key[i]`` or, for "cholesky_log",
+        ``key[Li,j]`` (entry ``(i, j)`` of the Cholesky factor)."""
         out = []
         for s in self.specs:
-            out.extend([s.key] if s.shape == () else [f"{s.key}[{i}]" for i in range(s.size)])
+            if s.bijector == "cholesky_log":
+                out.extend(f"{s.key}[L{i},{j}]" for i, j in zip(*np.tril_indices(s.shape[0])))
+            elif s.shape == ():
+                out.append(s.key)
+            else:
+                out.extend(f"{s.key}[{i}]" for i in range(s.size))
         return out
+
+    def entry_bijectors(self) -> list[str]:
+        """The elementwise bijector of every entry of ``u`` (see :func:`entry_bijectors`)."""
+        return [b for s in self.specs for b in entry_bijectors(s)]
 
     def check(self, cfg: Config) -> None:
         for s in self.specs:
@@ -215,14 +301,16 @@ class TunableSet:
     def physical(self, u: Float[Array, " n"]) -> dict[str, Array]:
         """``u`` -> {key: physical value of its shape}."""
         return {
-            s.key: forward(s, jnp.reshape(u[a:b], s.shape))
+            s.key: forward(s, jnp.reshape(u[a:b], s.u_shape))
             for s, (a, b) in zip(self.specs, self.offsets())
         }
 
     def physical_flat(self, u: Float[Array, " n"]) -> Float[Array, " n"]:
-        """Physical values flattened in the order of ``u`` (for the delta method)."""
-        phys = self.physical(u)
-        return jnp.concatenate([jnp.reshape(phys[s.key], -1) for s in self.specs])
+        """The reported coordinates in the order of ``u`` (physical values; Cholesky-factor
+        entries for "cholesky_log"): an elementwise map of ``u``, for the delta method."""
+        return jnp.concatenate(
+            [coordinates(s, u[a:b]) for s, (a, b) in zip(self.specs, self.offsets())]
+        )
 
     def to_config(self, cfg: Config, u) -> Config:
         """``cfg`` with the registry keys replaced by ``physical(u)`` (plain floats / tuples)."""
@@ -231,7 +319,10 @@ class TunableSet:
             if s.key not in REGISTRY:
                 continue
             v = np.asarray(phys[s.key], dtype=float)
-            val = tuple(float(x) for x in v) if s.shape else float(v)
+            if v.ndim == 2:
+                val = tuple(tuple(float(x) for x in row) for row in v)
+            else:
+                val = tuple(float(x) for x in v) if s.shape else float(v)
             cfg = _set(cfg, s.key.split("."), val)
         return cfg
 

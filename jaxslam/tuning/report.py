@@ -28,6 +28,17 @@ def _num(x):
     return x if math.isfinite(x) else None
 
 
+def _finite(obj):
+    """``obj`` with every non-finite float replaced by None (strict JSON)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float):
+        return _num(obj)
+    return obj
+
+
 def report_dict(result, missions: list | None = None) -> dict:
     """Plain mapping of ``result`` (the JSON schema; see module docstring)."""
     params = {
@@ -43,8 +54,8 @@ def report_dict(result, missions: list | None = None) -> dict:
         "parameters": params,
         "objective_before": _num(result.objective_before),
         "objective_after": _num(result.objective_after),
-        "nis_before": result.nis_before,
-        "nis_after": result.nis_after,
+        "nis_before": _finite(result.nis_before),
+        "nis_after": _finite(result.nis_after),
         "optimizer": {
             "method": opt.method,
             "iterations": opt.n_iter,

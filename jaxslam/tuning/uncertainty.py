@@ -1,13 +1,19 @@
 """1-sigma of fitted parameters (Laplace / Fisher) and an observability check.
 
-At the optimum ``u*`` of the innovation NLL, ``H_u = d^2 NLL / du^2`` is the observed Fisher
-information, ``cov(u) ~= H_u^-1`` (Laplace approximation). The physical parameters
-``x = g(u)`` (elementwise bijectors, :mod:`jaxslam.tuning.params`) get, by the delta method,
-``cov(x) = J H_u^-1 J^T`` with ``J = dg/du`` (diagonal). Only meaningful for ``"nll"``.
+At the optimum ``u*`` of the innovation NLL the curvature ``H_u`` gives ``cov(u) ~= H_u^-1``
+(Laplace approximation). ``H_u`` is by default the Fisher information of the innovation
+likelihood (Gupta-Mehra form, first derivatives only, from the same forward-mode pass as the
+gradient: :func:`jaxslam.tuning.objectives.value_grad_fisher`), or on request the exact Hessian
+``d^2 NLL / du^2`` (the observed information). The physical parameters
+``x = g(u)`` (the reported coordinates, an elementwise map of ``u``:
+:mod:`jaxslam.tuning.params`) get, by the delta method, ``cov(x) = J H_u^-1 J^T`` with
+``J = dg/du`` (diagonal). Only meaningful for ``"nll"``.
 
 Observability: the Fisher information in *physical* units, ``F_x = J^-T H_u J^-1``, is scaled
 by a resolution ``r_i`` per parameter (what a user would call "determined": 50 % of a scale,
-5 cm of a lever arm, 10 ms of latency, 0.01 m/s^2 and 1e-3 rad/s of bias):
+5 cm of a lever arm, 10 ms of latency, 0.01 m/s^2 and 1e-3 rad/s of bias; for the Cholesky
+factor of a "cholesky_log" covariance block, half its diagonal entry or, off the diagonal,
+half the geometric mean of the two diagonal entries of its row and column):
 ``F_s = diag(r) F_x diag(r)``. An eigenvalue ``lambda < 1`` of ``F_s`` is a direction the data
 do not pin down to within its resolution (``1/sqrt(lambda) > 1``): every parameter with a
 component ``|v_i| > 0.3`` in such an eigenvector is named in the warning.
@@ -18,14 +24,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslam.tuning.objectives import Problem, objective
+from jaxslam.tuning.objectives import Problem, observed_hessian, value_grad_fisher
 
-__all__ = ["Uncertainty", "laplace", "hessian", "resolution"]
+__all__ = ["Uncertainty", "laplace", "hessian", "fisher", "resolution", "CURVATURES"]
 
 log = logging.getLogger("jaxslam.tuning")
 
@@ -45,7 +50,15 @@ class Uncertainty:
     warning: str
 
 
-hessian = eqx.filter_jit(jax.hessian(objective))
+def hessian(u, problem: Problem) -> np.ndarray:
+    """Exact Hessian ``d^2 objective / du^2`` (n, n) at ``u`` (forward over forward mode)."""
+    return np.asarray(observed_hessian(jnp.asarray(u), problem))
+
+
+def fisher(u, problem: Problem) -> np.ndarray:
+    """Fisher information of the innovation likelihood (n, n) at ``u`` (first derivatives
+    only; :func:`jaxslam.tuning.objectives.value_grad_fisher`)."""
+    return np.asarray(value_grad_fisher(jnp.asarray(u), problem)[2])
 
 
 def resolution(key: str, value: float, bijector: str) -> float:
@@ -63,19 +76,43 @@ def resolution(key: str, value: float, bijector: str) -> float:
     return 0.1 * max(abs(value), 1.0)
 
 
-def laplace(problem: Problem, u, threshold: float = 0.3) -> Uncertainty:
-    """Uncertainty and observability of the parameters of ``problem`` at ``u`` (the optimum)."""
+def _cholesky_resolutions(ts, x: np.ndarray, r: np.ndarray) -> None:
+    """Off-diagonal Cholesky-factor entries ``L_ij`` of "cholesky_log" blocks: resolution
+    ``0.5 sqrt(L_ii L_jj)`` (half the scale of their rows), in place."""
+    for s, (a, _) in zip(ts.specs, ts.offsets()):
+        if s.bijector != "cholesky_log":
+            continue
+        rows, cols = np.tril_indices(s.shape[0])
+        d = {int(i): x[a + k] for k, (i, j) in enumerate(zip(rows, cols)) if i == j}
+        for k, (i, j) in enumerate(zip(rows, cols)):
+            if i != j:
+                r[a + k] = 0.5 * np.sqrt(abs(d[int(i)] * d[int(j)]))
+
+
+CURVATURES = ("fisher", "hessian")
+
+
+def laplace(problem: Problem, u, threshold: float = 0.3, curvature: str = "fisher") -> Uncertainty:
+    """Uncertainty and observability of the parameters of ``problem`` at ``u`` (the optimum).
+
+    ``curvature``: ``"fisher"`` (default) the Fisher information of the innovation likelihood
+    from one forward-mode pass, or ``"hessian"`` the exact Hessian of the NLL (forward over
+    forward; several times the compile time). At the optimum of a well-specified model the two
+    agree asymptotically; the Fisher information is never indefinite."""
+    if curvature not in CURVATURES:
+        raise ValueError(f"unknown curvature {curvature!r}: choose one of {CURVATURES}")
     ts = problem.tunable
     problem = dataclasses.replace(problem, scale=1.0)
     u = jnp.asarray(u)
-    H = np.asarray(hessian(u, problem))
+    H = fisher(u, problem) if curvature == "fisher" else hessian(u, problem)
     H = 0.5 * (H + H.T)
     x = np.asarray(ts.physical_flat(u))
     J = np.asarray(jax.jacfwd(ts.physical_flat)(u))
     jd = np.diag(J)  # the bijectors are elementwise
     labels = ts.labels()
-    bij = [s.bijector for s in ts.specs for _ in range(s.size)]
+    bij = ts.entry_bijectors()
     r = np.array([resolution(lab, xi, b) for lab, xi, b in zip(labels, x, bij)])
+    _cholesky_resolutions(ts, x, r)
     F_x = H / np.outer(jd, jd)
     F_s = F_x * np.outer(r, r)
     lam, V = np.linalg.eigh(F_s)
