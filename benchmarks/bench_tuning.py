@@ -109,6 +109,7 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
         rec.update(
             nm_s=nm.seconds, nm_evals=nm.n_eval, nm_fun=nm.fun, nm_converged=nm.converged,
             nm_over_bfgs_seconds=nm.seconds / r.seconds, nm_over_bfgs_evals=nm.n_eval / r.n_eval,
+            nm_over_scoring_seconds=nm.seconds / sc_r.seconds,
         )
     rec.update(machine_info())
     emit(rec)
@@ -131,8 +132,9 @@ def main(argv=None) -> None:
             ("gradient_over_forward", "grad/fwd"), ("reverse_over_forward", "rev grad/fwd"), ("bfgs_s", "BFGS s"), ("bfgs_evals", "BFGS evals"),
             ("scoring_s", "scoring s"), ("scoring_evals", "scoring evals"), ("bfgs_over_scoring_seconds", "BFGS/scoring s"),
             ("nm_s", "NM s"), ("nm_evals", "NM evals"), ("nm_over_bfgs_seconds", "NM/BFGS s"),
+            ("nm_over_scoring_seconds", "NM/scoring s"),
         ],
-        title="tuning: gradient-based (optimistix BFGS) vs derivative-free (scipy Nelder-Mead)",
+        title="tuning: gradient-based (Fisher scoring, optimistix BFGS) vs derivative-free (scipy Nelder-Mead)",
     )
 
 
