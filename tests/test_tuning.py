@@ -145,9 +145,50 @@ def test_drivers_converge_and_flag_non_convergence(method):
         assert not bad.converged and bad.message
 
 
+def _rosenbrock(u, args):
+    return jnp.array([10.0 * (u[1] - u[0] ** 2), args - u[0]])
+
+
+def test_levenberg_marquardt_least_squares_driver():
+    r = optimize.minimize_least_squares(_rosenbrock, [np.array([-1.2, 1.0]), np.array([3.0, -2.0])], 1.0, tol=1e-12)
+    assert r.converged and r.method == "lm", r.message
+    np.testing.assert_allclose(r.x, [1.0, 1.0], atol=1e-8)
+    assert r.fun < 1e-16 and len(r.restarts) == 2 and r.n_eval == len(r.history) > 0
+    bad = optimize.minimize_least_squares(_rosenbrock, [np.array([-1.2, 1.0])], 1.0, tol=1e-14, maxiter=2)
+    assert not bad.converged and "unconverged after 2 steps" in bad.message
+
+
+def test_nis_tuning_by_levenberg_marquardt(truth):
+    """The NIS objective in its least-squares form (residuals: log mean NIS - log d and the log
+    mean normalised squared innovation per component), fitted by optimistix LM from sigmas
+    3x off: the objective drops by more than 100x, every residual is below 0.2 (a mean
+    normalised square within ~20 % of its expectation; north and east share one sigma, so not
+    all can vanish) and the NIS is inside its band."""
+    sc, res = truth
+    log = noisy_log(sc, res, 5)
+    start = _off(Config(), 0.045, 0.01, 0.005, 0.09)
+    r = optimize.fit([log], start, SIGMA_KEYS, objective="nis", method="lm", maxiter=50, uncertainty=False)
+    assert r.opt.method == "lm" and r.opt.converged, r.opt.message
+    assert r.objective_after < 1e-2 * r.objective_before, (r.objective_before, r.objective_after)
+    for name, d in r.nis_after.items():
+        assert d["in_band"], (name, d)
+    assert not all(d["in_band"] for d in r.nis_before.values())
+    # the residual vector is the objective's least-squares form
+    ts = TunableSet.from_keys(SIGMA_KEYS)
+    pb = ob.make_problem([log], start, ts, "eskf", "nis")
+    u = jnp.asarray(r.u)
+    resid = np.asarray(ob.nis_residuals(u, pb))
+    assert resid.shape == (8,) and np.max(np.abs(resid)) < 0.2, resid  # 2 streams x (1 + 3)
+    assert float(np.sum(resid**2)) == pytest.approx(float(ob.objective_jit(u, pb)), rel=1e-12)
+    with pytest.raises(ValueError, match="NIS objective"):
+        optimize.fit([log], start, SIGMA_KEYS, objective="nll", method="lm")
+
+
 def test_scoring_needs_a_tuning_problem():
     with pytest.raises(ValueError, match="minimize_scoring"):
         optimize.minimize(_quadratic, np.zeros(3), jnp.zeros(3), "scoring")
+    with pytest.raises(ValueError, match="minimize_least_squares"):
+        optimize.minimize(_quadratic, np.zeros(3), jnp.zeros(3), "lm")
     with pytest.raises(ValueError, match="unknown optimiser 'simplex'"):
         optimize.minimize(_quadratic, np.zeros(3), jnp.zeros(3), "simplex")
 

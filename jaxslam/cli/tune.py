@@ -26,8 +26,11 @@ def add_common_arguments(p: argparse.ArgumentParser, out_help: str) -> None:
     p.add_argument("--filter", choices=("eskf", "ukfm"), default="eskf", help="filter (default: eskf)")
     p.add_argument(
         "--method", default=None,
-        choices=("scoring", "bfgs", "lbfgsb", "adam", "lbfgs", "newton", "nelder-mead"),
-        help="optimiser (default: Fisher scoring for --objective nll, optimistix BFGS for nis)",
+        choices=("scoring", "lm", "bfgs", "lbfgsb", "adam", "lbfgs", "newton", "nelder-mead"),
+        help=(
+            "optimiser (default: Fisher scoring for --objective nll, optimistix BFGS for nis; "
+            "lm: Levenberg-Marquardt on the NIS residuals)"
+        ),
     )
     p.add_argument("--maxiter", type=int, default=200, help="iteration limit (default 200)")
 

@@ -56,6 +56,7 @@ __all__ = [
     "value_and_grad",
     "value_grad_fisher",
     "objective_fwdgrad",
+    "nis_residuals",
     "observed_hessian",
     "run_mission",
     "nis_statistics",
@@ -168,14 +169,38 @@ def nis_statistics(out: nav.RunOutput) -> list[tuple[Array, Array, Array]]:
     return stats
 
 
-def _nis_objective(out: nav.RunOutput, dofs: tuple[int, ...]) -> Array:
-    total = 0.0
+def _nis_residuals(out: nav.RunOutput, dofs: tuple[int, ...]) -> Array:
+    """The NIS objective's residuals (its least-squares form): per stream
+    ``log mean NIS - log d`` and the ``log`` of each component's mean ``nu_i^2 / S_ii``."""
+    res = []
     for (n, mean_nis, comp), dof in zip(nis_statistics(out), dofs):
         has = n > 0
         mn = jnp.where(has, mean_nis, float(dof))
         cp = jnp.where(has, comp, 1.0)
-        total = total + (jnp.log(mn) - np.log(dof)) ** 2 + jnp.sum(jnp.log(cp) ** 2)
-    return total
+        res.append(jnp.concatenate([jnp.reshape(jnp.log(mn) - np.log(dof), (1,)), jnp.log(cp)]))
+    return jnp.concatenate(res)
+
+
+def _nis_objective(out: nav.RunOutput, dofs: tuple[int, ...]) -> Array:
+    return jnp.sum(_nis_residuals(out, dofs) ** 2)
+
+
+def nis_residuals(u: Float[Array, " n"], problem: Problem) -> Float[Array, " m"]:
+    """Residual vector whose sum of squares is the ``"nis"`` objective of ``problem`` at ``u``
+    (without ``extra``; ``problem.scale`` ignored), for least-squares drivers (optimistix
+    Levenberg-Marquardt). Missions grouped as the objective evaluates them, streams in order
+    within each."""
+    res = []
+    for group in _mission_groups(problem.missions):
+        def one(m):
+            return _nis_residuals(run_mission(problem, m, u), m.dofs)
+
+        if len(group) == 1:
+            res.append(one(group[0]))
+        else:
+            stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *group)
+            res.append(jnp.reshape(jax.lax.map(one, stacked), -1))
+    return jnp.concatenate(res)
 
 
 def _mission_groups(missions) -> list[list[MissionData]]:

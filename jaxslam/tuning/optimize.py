@@ -9,6 +9,9 @@ Methods:
 * ``"newton"``   damped saddle-free Newton (``|H|`` through its eigenvalues, step halving);
   few-parameter problems; a pure function (:func:`newton`) that ``vmap`` batches over missions;
 * ``"nelder-mead"`` scipy's derivative-free simplex (the baseline of the benchmark);
+* ``"lm"``       optimistix Levenberg-Marquardt on a least-squares form ``r(u, args)`` (vector)
+  (:func:`minimize_least_squares`; in :func:`fit` the NIS objective's residuals, whose sum of
+  squares it is); Jacobians by forward mode;
 * ``"scoring"``  Fisher scoring with Levenberg-Marquardt damping (:func:`minimize_scoring`), for
   the innovation NLL of a tuning :class:`~jaxslam.tuning.objectives.Problem` only: each step
   solves ``(I + lambda diag I) d = -g`` with the Fisher information ``I`` from the same
@@ -39,12 +42,13 @@ import numpy as np
 
 __all__ = [
     "OptResult", "TuningResult", "METHODS", "minimize", "minimize_restarts", "minimize_scoring",
+    "minimize_least_squares",
     "newton", "forward_value_and_grad", "fit", "nis_summary",
 ]
 
 log = logging.getLogger("jaxslam.tuning")
 
-METHODS = ("scoring", "bfgs", "lbfgsb", "adam", "lbfgs", "newton", "nelder-mead")
+METHODS = ("scoring", "lm", "bfgs", "lbfgsb", "adam", "lbfgs", "newton", "nelder-mead")
 
 
 @dataclasses.dataclass
@@ -257,6 +261,8 @@ def minimize(
     compiled once more); the tuning driver passes its NIS pass, which it compiles anyway."""
     if method == "scoring":
         raise ValueError("'scoring' needs a tuning Problem: use minimize_scoring() or fit()")
+    if method == "lm":
+        raise ValueError("'lm' needs a residual function: use minimize_least_squares() or fit()")
     if method not in _DRIVERS:
         raise ValueError(f"unknown optimiser {method!r}: choose one of {', '.join(METHODS)}")
     _HISTORY.clear()
@@ -296,6 +302,45 @@ def _best_of_starts(x0s: Sequence, run: Callable) -> OptResult:
     best.restarts = runs
     best.seconds = seconds
     return best
+
+
+def _recorded_residuals(u, r_args):
+    r, args = r_args
+    res = r(u, args)
+    jax.debug.callback(_record, jnp.sum(res**2))
+    return res
+
+
+def minimize_least_squares(
+    r: Callable, x0s: Sequence, args=None, *, maxiter: int = 200, tol: float = 1e-8
+) -> OptResult:
+    """Minimise ``sum(r(u, args)^2)`` by optimistix Levenberg-Marquardt from every start in
+    ``x0s`` (the best one kept, the others in ``restarts``); ``tol``: its relative and absolute
+    step / objective tolerance. ``fun`` is the sum of squares."""
+    import optimistix as optx
+
+    solver = optx.LevenbergMarquardt(rtol=tol, atol=tol)
+
+    def run(x0) -> OptResult:
+        _HISTORY.clear()
+        t0 = time.perf_counter()
+        sol = optx.least_squares(
+            _recorded_residuals, solver, jnp.asarray(x0, dtype=float), args=(r, args),
+            max_steps=maxiter, throw=False,
+        )
+        ok = bool(sol.result == optx.RESULTS.successful)
+        n = int(sol.stats["num_steps"])
+        msg = "converged" if ok else f"optimistix Levenberg-Marquardt stopped unconverged after {n} steps ({sol.result})"
+        if not ok:
+            log.warning("lm did not converge: %s", msg)
+        x = np.asarray(sol.value)
+        fun = float(jnp.sum(eqx.filter_jit(r)(jnp.asarray(x), args) ** 2))
+        return OptResult(
+            x=x, fun=fun, converged=ok, n_iter=n, n_eval=len(_HISTORY), history=list(_HISTORY),
+            message=msg, seconds=time.perf_counter() - t0, method="lm",
+        )
+
+    return _best_of_starts(x0s, run)
 
 
 def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3):
@@ -488,6 +533,10 @@ def fit(
         method = "scoring" if objective == "nll" else "bfgs"
     if method == "scoring":
         opt = minimize_scoring(problem, x0s, maxiter=min(maxiter, 100), tol=tol)
+    elif method == "lm":
+        if objective != "nis" or extra_term is not None:
+            raise ValueError("method 'lm' fits the NIS objective (its least-squares form) without extra terms")
+        opt = minimize_least_squares(ob.nis_residuals, x0s, problem, maxiter=maxiter, tol=tol)
     else:
         # reverse-mode drivers get the forward-mode gradient through a custom VJP; the Newton
         # driver and Nelder-Mead take the plain objective (forward-differentiable / none)
