@@ -217,3 +217,22 @@ def test_interrupt_while_writing_leaves_no_partial_output(tmp_path, mission, mon
     assert rc == 130
     assert capsys.readouterr().err.strip().splitlines()[-1] == "jaxslam: interrupted"
     assert os.listdir(out_dir) == []  # neither the report nor a temporary file is left
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["tune", "m.mcap", "-o", "t.yaml", "--method", "lm"], "--method lm needs --objective nis"),
+        (["tune", "m.mcap", "-o", "t.yaml", "--method", "scoring", "--objective", "nis"], "--method scoring needs --objective nll"),
+        (["calibrate", "m.mcap", "-o", "c.yaml", "--method", "lm"], "calibrate maximises the likelihood"),
+    ],
+)
+def test_method_objective_mismatch_is_a_usage_error(tmp_path, monkeypatch, capsys, argv, words):
+    """Rejected before any mission is read (the missions here do not exist), exit code 2."""
+    from jaxslam.cli.main import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err
+    assert os.listdir(tmp_path) == []

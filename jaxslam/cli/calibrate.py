@@ -47,6 +47,11 @@ def run(args: argparse.Namespace) -> int:
     bad = sorted(set(what) - set(WHAT))
     if bad or not what:
         raise ConfigError(f"--what: unknown item(s) {', '.join(bad) or '(none given)'}; choose from {', '.join(WHAT)}")
+    if args.method == "lm":
+        raise ConfigError(
+            "--method lm fits the NIS objective (jaxslam tune --objective nis); calibrate maximises "
+            "the likelihood: use scoring (the default) or bfgs"
+        )
     logs = read_logs(args, cfg)
     result = calibrate(logs, cfg, what, filter_type=args.filter, method=args.method, maxiter=args.maxiter)
     _summary(result)

@@ -132,11 +132,15 @@ def _summary(result) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from jaxslam.config import Config
+    from jaxslam.config import Config, ConfigError
     from jaxslam.io.config_file import load_config
     from jaxslam.tuning.optimize import fit
     from jaxslam.tuning.params import noise_keys
 
+    if args.method == "lm" and args.objective != "nis":
+        raise ConfigError("--method lm needs --objective nis (Levenberg-Marquardt on the NIS residuals)")
+    if args.method == "scoring" and args.objective != "nll":
+        raise ConfigError("--method scoring needs --objective nll (Fisher scoring of the likelihood)")
     cfg = load_config(args.config) if args.config else Config()
     keys = tuple(k.strip() for k in args.fit.split(",") if k.strip()) if args.fit else noise_keys(cfg)
     logs = read_logs(args, cfg)
