@@ -75,13 +75,8 @@ def cross(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Array, ".
 def rot_coeffs(w: Float[Array, "... 3"]) -> tuple[Array, Array, Array, Array, Array]:
     """``(theta2, a, b, c, d)`` of rotation vectors ``w``: ``a = sin t/t``, ``b = (1-cos t)/t^2``,
     ``c = (t - sin t)/t^3``, ``d = (t^2 + 2 cos t - 2)/(2 t^4)`` (Taylor below ``t = 1e-2``)."""
-    theta2 = jnp.sum(w * w, axis=-1)
+    theta2, a, b, c = nm.rotation_coefficients(w)
     small, t2, t = nm.safe_theta(theta2, nm.small_angle(w))
-    s = jnp.sin(t)
-    half = jnp.sin(0.5 * t)
-    a = jnp.where(small, nm.poly(theta2, nm.SINC), s / t)
-    b = jnp.where(small, nm.poly(theta2, nm.COSC), 2.0 * half * half / t2)
-    c = jnp.where(small, nm.poly(theta2, nm.SINC3), (t - s) / (t2 * t))
     d = jnp.where(small, nm.poly(theta2, nm.Q2), (t2 + 2.0 * jnp.cos(t) - 2.0) / (2.0 * t2 * t2))
     return theta2, a, b, c, d
 

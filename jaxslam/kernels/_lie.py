@@ -45,14 +45,7 @@ def _hat_batch(w: Float[Array, "N 3"]) -> Float[Array, "N 3 3"]:
 
 def _coeffs_batch(w: Float[Array, "N 3"]) -> tuple[Array, Array, Array, Array]:
     """``theta2``, ``a = sin t/t``, ``b = (1-cos t)/t^2``, ``c = (t - sin t)/t^3`` per row."""
-    theta2 = jnp.sum(w * w, axis=-1)
-    small, t2, t = nm.safe_theta(theta2, nm.small_angle(w))
-    s = jnp.sin(t)
-    half = jnp.sin(0.5 * t)
-    a = jnp.where(small, nm.poly(theta2, nm.SINC), s / t)
-    b = jnp.where(small, nm.poly(theta2, nm.COSC), 2.0 * half * half / t2)
-    c = jnp.where(small, nm.poly(theta2, nm.SINC3), (t - s) / (t2 * t))
-    return theta2, a, b, c
+    return nm.rotation_coefficients(w)
 
 
 def _rodrigues(w: Array, theta2: Array, a: Array, b: Array) -> Float[Array, "N 3 3"]:

@@ -54,3 +54,18 @@ def safe_norm(v: Array) -> Array:
     n2 = jnp.sum(v * v, axis=-1)
     pos = n2 > 0.0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)
+
+
+def rotation_coefficients(w: Array) -> tuple[Array, Array, Array, Array]:
+    """``(theta2, a, b, c)`` of rotation vectors ``w`` (..., 3), ``t = |w|``: ``a = sin t / t``,
+    ``b = (1 - cos t) / t^2``, ``c = (t - sin t) / t^3`` (Taylor series below the small-angle
+    threshold; ``b`` through ``2 sin^2(t/2)`` to avoid cancellation). The one definition the
+    SO(3) / SE(3) maps, the batched kernels and the INS kernel share."""
+    theta2 = jnp.sum(w * w, axis=-1)
+    small, t2, t = safe_theta(theta2, small_angle(w))
+    s = jnp.sin(t)
+    half = jnp.sin(0.5 * t)
+    a = jnp.where(small, poly(theta2, SINC), s / t)
+    b = jnp.where(small, poly(theta2, COSC), 2.0 * half * half / t2)
+    c = jnp.where(small, poly(theta2, SINC3), (t - s) / (t2 * t))
+    return theta2, a, b, c

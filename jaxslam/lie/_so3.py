@@ -80,14 +80,9 @@ def vee(W: Float[Array, "3 3"]) -> Float[Array, "3"]:
 
 
 def _coeffs(w: Float[Array, "3"]) -> tuple[Array, Array, Array]:
-    """``a = sin t / t``, ``b = (1 - cos t) / t^2``, ``c = (t - sin t) / t^3`` with ``t = |w|``."""
-    theta2 = jnp.dot(w, w)
-    small, t2, t = nm.safe_theta(theta2, nm.small_angle(w))
-    s = jnp.sin(t)
-    half = jnp.sin(0.5 * t)
-    a = jnp.where(small, nm.poly(theta2, nm.SINC), s / t)
-    b = jnp.where(small, nm.poly(theta2, nm.COSC), 2.0 * half * half / t2)
-    c = jnp.where(small, nm.poly(theta2, nm.SINC3), (t - s) / (t2 * t))
+    """``a = sin t / t``, ``b = (1 - cos t) / t^2``, ``c = (t - sin t) / t^3`` with ``t = |w|``
+    (:func:`jaxslam.lie._numerics.rotation_coefficients`)."""
+    _, a, b, c = nm.rotation_coefficients(w)
     return a, b, c
 
 
