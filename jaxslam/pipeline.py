@@ -170,7 +170,9 @@ def nav_params(cfg: Config, prep: Prepared) -> nav.NavFilterParams:
     sv = jnp.array([a.sigma_vertical for a in ants])
     if cfg.gnss.sigma_heading_deg is not None:
         s_psi = np.deg2rad(cfg.gnss.sigma_heading_deg)
-    elif len(ants) > 1:
+    elif len(ants) > 1 and cfg.gnss.mode == "position_heading":
+        # derived from the baseline only where the heading is measured; in mode "positions" it is
+        # unused (and the baseline may be zero, e.g. lever arms zeroed before calibration)
         base = np.asarray(ants[1].lever_arm_frd) - np.asarray(ants[0].lever_arm_frd)
         s_psi = float(np.hypot(ants[0].sigma_horizontal, ants[1].sigma_horizontal) / np.linalg.norm(base[:2]))
     else:

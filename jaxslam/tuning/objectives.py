@@ -97,10 +97,6 @@ class Problem(eqx.Module):
 def mission_data(log: MissionLog, cfg: Config, core: nav.FilterCore) -> MissionData:
     """Prepare ``log`` once (alignment, timeline) for repeated objective evaluations."""
     prep = pipeline.prepare(log, cfg)
-    if cfg.gnss.mode == "positions" and cfg.gnss.sigma_heading_deg is None:
-        # the heading sigma is unused in mode "positions": give one so nav_params does not derive
-        # it from the antenna baseline, which is zero when calibration starts from zero lever arms
-        cfg = dataclasses.replace(cfg, gnss=dataclasses.replace(cfg.gnss, sigma_heading_deg=1.0))
     params = pipeline.nav_params(cfg, prep)
     params = dataclasses.replace(
         params, gate_pos=jnp.asarray(jnp.inf), gate_heading=jnp.asarray(jnp.inf)
@@ -190,17 +186,11 @@ def nis_residuals(u: Float[Array, " n"], problem: Problem) -> Float[Array, " m"]
     (without ``extra``; ``problem.scale`` ignored), for least-squares drivers (optimistix
     Levenberg-Marquardt). Missions grouped as the objective evaluates them, streams in order
     within each."""
-    res = []
-    for group in _mission_groups(problem.missions):
-        def one(m):
-            return _nis_residuals(run_mission(problem, m, u), m.dofs)
 
-        if len(group) == 1:
-            res.append(one(group[0]))
-        else:
-            stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *group)
-            res.append(jnp.reshape(jax.lax.map(one, stacked), -1))
-    return jnp.concatenate(res)
+    def one(m):
+        return _nis_residuals(run_mission(problem, m, u), m.dofs)
+
+    return jnp.concatenate([jnp.reshape(r, -1) for r in _map_mission_groups(problem.missions, one)])
 
 
 def _mission_groups(missions) -> list[list[MissionData]]:
@@ -215,6 +205,20 @@ def _mission_groups(missions) -> list[list[MissionData]]:
     return list(groups.values())
 
 
+def _map_mission_groups(missions, fn) -> list:
+    """``fn(mission)`` over every group of :func:`_mission_groups`: one output per group with a
+    leading mission axis (one ``lax.map`` over the stacked missions; a group of one is called
+    directly and given the axis)."""
+    out = []
+    for group in _mission_groups(missions):
+        if len(group) == 1:
+            out.append(jax.tree_util.tree_map(lambda x: x[None], fn(group[0])))
+        else:
+            stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *group)
+            out.append(jax.lax.map(fn, stacked))
+    return out
+
+
 def _one_mission(problem: Problem, m: MissionData, u):
     out = run_mission(problem, m, u)
     if problem.kind == "nll":
@@ -227,17 +231,11 @@ def _one_mission(problem: Problem, m: MissionData, u):
 
 def _objective_and_innovations(u, problem: Problem):
     """The objective (without ``problem.extra``) and, per mission group and stream, the
-    updates' innovations (..., d), covariances (..., d, d) and acceptance (...,)."""
+    updates' innovations (M, ..., d), covariances (M, ..., d, d) and acceptance (M, ...)."""
     total = 0.0
     innov = []
-    for group in _mission_groups(problem.missions):
-        if len(group) == 1:
-            value, parts = _one_mission(problem, group[0], u)
-        else:
-            stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *group)
-            values, parts = jax.lax.map(lambda m: _one_mission(problem, m, u), stacked)
-            value = jnp.sum(values)
-        total = total + value
+    for values, parts in _map_mission_groups(problem.missions, lambda m: _one_mission(problem, m, u)):
+        total = total + jnp.sum(values)
         innov.extend(parts)
     return total, innov
 
@@ -354,4 +352,3 @@ def scaled(problem: Problem) -> Problem:
 
 
 objective_jit = eqx.filter_jit(objective)
-
