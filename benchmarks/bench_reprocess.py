@@ -9,12 +9,13 @@ What is measured
 ----------------
 * **Mission end to end**: one simulated survey (``examples/survey_sim.yaml``: 200 Hz IMU, two
   5 Hz GNSS antennas) written as ROS 2 MCAP, then ``jaxslam.batch.reprocess_mission`` (read the
-  MCAP, ESKF filter, write every output incl. odometry.mcap, track.geojson and report.html) in
-  this process, twice: the first call compiles (compile time = first - second, and the XLA
-  compilations counted with ``_common.CompileCounter``), the second is the warm run time, split
-  into read / filter / write stages. The smoother is not part of ``reprocess`` yet (the issue's
-  target includes it): not measured. The UKF-M is run on the same file in the same run as the
-  peer and the ratio printed.
+  MCAP, ESKF filter, mission smoother, write every output incl. odometry.mcap, track.geojson and
+  report.html) in this process, twice: the first call compiles (compile time = first - second,
+  and the XLA compilations counted with ``_common.CompileCounter``), the second is the warm run
+  time, split into read / filter / smoother / write stages. The smoother runs in the mode of
+  ``smoother.mode`` (``--smoother batch|fixed_lag``; default fixed_lag for the hour, the bounded
+  memory mode meant for long missions, batch at smoke size). The UKF-M is run on the same file in
+  the same run as the peer and the ratio printed.
 * **Batch**: N copies of one simulated mission (different file names) through
   ``jaxslam.batch.run_batch``, each batch in a fresh driver process: first with 1 worker and an
   empty JAX compilation cache (the cold batch: its first mission compiles and fills the cache),
@@ -58,11 +59,13 @@ def simulate(path: Path, duration_s: float, static_s: float, seed: int = 7) -> f
     return time.perf_counter() - t0
 
 
-def mission_end_to_end(mcap: Path, work: Path, filt: str) -> dict:
+def mission_end_to_end(mcap: Path, work: Path, filt: str, smoother: str = "batch") -> dict:
     from jaxslam.batch import reprocess_mission
     from jaxslam.config import Config
 
-    cfg = dataclasses.replace(Config(), filter=dataclasses.replace(Config().filter, type=filt))
+    c0 = Config()
+    cfg = dataclasses.replace(c0, filter=dataclasses.replace(c0.filter, type=filt),
+                              smoother=dataclasses.replace(c0.smoother, mode=smoother))
     rows = []
     for k in range(2):
         with CompileCounter() as cc:
@@ -73,6 +76,7 @@ def mission_end_to_end(mcap: Path, work: Path, filt: str) -> dict:
     cold, warm = rows
     return {
         "filter": filt,
+        "smoother": smoother,
         "duration_s": s["duration_s"],
         "first_s": cold["seconds"],
         "warm_s": warm["seconds"],
@@ -81,6 +85,7 @@ def mission_end_to_end(mcap: Path, work: Path, filt: str) -> dict:
         "xla_compiles_warm": warm["compiles"],
         "read_s": warm["read"],
         "filter_s": warm["filter"],
+        "smoother_s": warm.get("smoother"),
         "write_s": warm["write"],
         "html_s": warm.get("report_html"),
         "realtime_x": s["duration_s"] / warm["seconds"],
@@ -133,7 +138,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--smoke", action="store_true", help="small sizes (CI)")
     ap.add_argument("--keep", metavar="DIR", help="work in DIR and keep it")
+    ap.add_argument("--smoother", choices=("batch", "fixed_lag"), default=None,
+                    help="smoother.mode of the end-to-end run (default: batch at smoke size, fixed_lag for the hour)")
+    ap.add_argument("--no-batch", action="store_true", help="only the end-to-end mission")
     args = ap.parse_args(argv)
+    smoother = args.smoother or ("batch" if args.smoke else "fixed_lag")
     mission_s, batch_n, batch_s = (30.0, 4, 20.0) if args.smoke else (3600.0, 8, 300.0)
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_reprocess_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -143,16 +152,18 @@ def main(argv=None) -> int:
         sim_s = simulate(long, mission_s, 60.0 if mission_s > 600 else 10.0)
         emit({"bench": "simulate", "duration_s": mission_s, "seconds": sim_s,
               "mcap_bytes": long.stat().st_size})
-        rows = [mission_end_to_end(long, work, f) for f in ("eskf", "ukfm")]
+        rows = [mission_end_to_end(long, work, f, smoother) for f in ("eskf", "ukfm")]
         for r in rows:
             emit({"bench": "mission_end_to_end", **r})
         table(rows, [("filter", "filter"), ("duration_s", "mission s"), ("first_s", "first s"),
                      ("compile_s", "compile s"), ("warm_s", "warm s"), ("read_s", "read"),
-                     ("filter_s", "filter"), ("write_s", "write"), ("html_s", "html"),
+                     ("filter_s", "filter"), ("smoother_s", "smoother"), ("write_s", "write"), ("html_s", "html"),
                      ("realtime_x", "x realtime"),
                      ("xla_compiles_warm", "compiles warm")],
-              title="one mission end to end (read, filter, outputs; no smoother)")
+              title=f"one mission end to end (read, filter, {smoother} smoother, outputs)")
         print(f"ukfm / eskf warm time: {rows[1]['warm_s'] / rows[0]['warm_s']:.2f}")
+        if args.no_batch:
+            return 0
 
         short = work / "short.mcap"
         simulate(short, batch_s, 10.0, seed=3)

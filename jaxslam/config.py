@@ -285,6 +285,16 @@ def _validate(cfg: Config) -> Config:
         )
     if cfg.gnss.mode == "position_heading" and cfg.gnss.secondary is None:
         raise ConfigError("gnss.mode: 'position_heading' needs gnss.secondary")
+    if cfg.gnss.mode == "position_heading":
+        # the heading's sigma is derived from the baseline (sigma_pos sqrt(2) / |b|): a zero
+        # baseline would give an infinite sigma, i.e. a heading measurement that does nothing
+        b = math.dist(cfg.gnss.secondary.lever_arm_frd, cfg.gnss.primary.lever_arm_frd)
+        if not b >= 0.01:
+            raise ConfigError(
+                f"gnss.mode: 'position_heading' needs an antenna baseline (secondary minus primary "
+                f"lever_arm_frd) of at least 0.01 m, got {b:.4g} m; use mode 'positions' (e.g. to "
+                "calibrate lever arms from zero)"
+            )
     topics = [cfg.topics.imu, cfg.topics.gnss_primary]
     if cfg.gnss.secondary is not None and cfg.topics.gnss_secondary is not None:
         topics.append(cfg.topics.gnss_secondary)

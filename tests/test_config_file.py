@@ -286,6 +286,11 @@ def test_unknown_key_names_key_and_file(tmp_path, text, words):
         ("smoother:\n  step_keyframes: true\n", "smoother.step_keyframes"),
         ("smoother:\n  window_keyframes: 50\n  step_keyframes: 50\n", "step_keyframes < window_keyframes"),
         ("smoother:\n  max_iterations: 0\n", "smoother.max_iterations"),
+        (
+            "gnss:\n  mode: position_heading\n  primary:\n    lever_arm_frd: [0, 0, 0]\n"
+            "  secondary:\n    lever_arm_frd: [0, 0, 0]\n",
+            "antenna baseline",
+        ),
     ],
 )
 def test_wrong_types_and_values_name_key_and_file(tmp_path, text, key):

@@ -7,12 +7,22 @@ simulator's rendered (noise-free) echo: per ping that sees a sphere, the first s
 +-1 m gate around the expected range whose intensity exceeds 4x the gate's background (the
 leading edge of the highlight), minus half a sample, plus N(0, 2 cm) range noise.  The gate (the
 association of echoes with targets) comes from the true geometry; the range values do not.
+
+The last two tests use no truth but the trajectory and the bathymetry: the noisy rendered pings
+(speckle, additive noise) of the two surveys go through the whole chain of
+:func:`jaxslam.sonar.calibration.calibrate_surveys` (local maps with a zero mounting, object
+detection, JCBB, merging across surveys, leading edges measured in the raw pings, fit, second
+round with the corrected mounting), in the library and through ``jaxslam calibrate --what
+sonar-mounting``.
 """
+
+import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import yaml
 
 import jaxslam  # noqa: F401  (float64)
 from jaxslam.sonar import calibration as C
@@ -105,3 +115,98 @@ def test_mounting_recovered_from_zero(problem):
     # targets found at their true footprint centres
     assert np.max(np.abs(out["targets_ne"] - tr.target_base_ned[:, :2])) < 0.05
     assert out["n_rejected"] < 0.03 * out["n_observations"]
+
+
+# ------------------------------------------------------------- from detections, no truth
+
+
+@pytest.fixture(scope="module")
+def surveys():
+    out = []
+    for alt in (6.0, 10.0):
+        survey = sim.SurveySpec(n_lines=3, line_length_m=25.0, line_spacing_m=20.0, altitude_m=alt)
+        targets = tuple(sim.Target("sphere", n, e, (RAD,)) for n, e in SPHERES)
+        sonar = sim.SonarSpec(n_samples=N_SAMPLES, max_range_m=MAX_RANGE)
+        out.append(sim.simulate_sidescan(sim.SideScanScenario(survey=survey, mounting=TRUE, targets=targets, sonar=sonar, seed=0)))
+    return out
+
+
+def _check_mounting(values, sigma, observable, tol_sigma=3.0):
+    truth = dict(zip(C.MOUNTING_NAMES, np.concatenate([TRUE.lever_arm_frd, TRUE.rpy_rad])))
+    assert {k for k, v in observable.items() if v} == {"lever_x", "lever_y", "lever_z", "pitch", "yaw"}
+    for k in ("lever_x", "lever_y", "lever_z", "pitch", "yaw"):
+        err = values[k] - truth[k]
+        assert abs(err) < (0.05 if k.startswith("lever") else np.radians(0.2)), (k, err)
+        assert abs(err) < tol_sigma * sigma[k] + 0.005, (k, err, sigma[k])  # + 5 mm / 0.3 deg for model error
+
+
+def test_mounting_recovered_from_detections(surveys):
+    """Lever arm within 5 cm and pitch / yaw within 0.2 deg from a zero initial mounting (off by
+    0.3-0.4 m and 1.5-2 deg), with associations and ranges found in the data."""
+    out = C.calibrate_surveys([(s.pings, s.truth.poses) for s in surveys], surveys[0].truth.seabed.bathymetry, SonarMounting(), radius_m=RAD)
+    assert out["result"] == "converged"
+    _check_mounting(out["values"], out["sigma"], out["observable"])
+    assert not out["observable"]["roll"] and out["values"]["roll"] == pytest.approx(0.0, abs=1e-9)
+    # the targets used are real spheres, found within 5 cm; at least 5 of the 7 were usable
+    assert out["targets_used"] >= 5
+    d = np.linalg.norm(out["targets_ne"][:, None, :] - np.array(SPHERES, float)[None], axis=2)
+    assert np.max(d.min(axis=1)) < 0.05
+    assert np.unique(d.argmin(axis=1)).size == out["targets_used"]  # no sphere fitted twice
+    assert out["n_observations"] > 80
+    assert out["n_rejected"] < 0.05 * out["n_observations"]
+    # the range residuals are what the detector's sigma says (chi2 / dof about 1 or below)
+    assert 0.2 < out["chi2"] / out["dof"] < 1.5
+    assert out["rms_residual_m"] < 0.04
+
+
+def test_calibrate_cli_sonar_mounting(surveys, tmp_path):
+    """``jaxslam calibrate --what sonar-mounting`` on the surveys written as ROS 2 MCAP with their
+    trajectories as estimates.npz and the bathymetry grid: the written configuration loads and
+    holds the mounting, the report its 1-sigma and observability."""
+    from jaxslam.cli.main import main
+    from jaxslam.io.config_file import load_config
+    from jaxslam.lie import so3
+    from jaxslam.sonar.io_mcap import write_sidescan_mcap
+
+    args = []
+    for k, s in enumerate(surveys):
+        tr = s.truth.poses
+        write_sidescan_mcap(tmp_path / f"pass{k}.mcap", s.pings)
+        q = np.stack([np.asarray(so3.to_quat(R)) for R in tr.R_ned_frd])
+        np.savez(tmp_path / f"nav{k}.npz", stamp_ns=tr.stamp_ns, origin_lla=tr.origin_lla, p_ned=tr.p_ned, q_ned_frd=q)
+        args += ["--nav", str(tmp_path / f"nav{k}.npz")]
+    b = surveys[0].truth.seabed.bathymetry
+    np.savez(tmp_path / "bathy.npz", depth_m=b.depth_m, origin_ne=b.origin_ne, spacing_m=b.spacing_m)
+    (tmp_path / "cfg.yaml").write_text("sonar:\n  resolution_m: 0.05\n  mounting_rpy_deg: [0.5, 0.0, 0.0]\n")
+    out = tmp_path / "cal.yaml"
+    rc = main(["-q", "calibrate", str(tmp_path / "pass0.mcap"), str(tmp_path / "pass1.mcap"), "--what", "sonar-mounting",
+               "-c", str(tmp_path / "cfg.yaml"), "--target-radius", str(RAD), "--bathymetry", str(tmp_path / "bathy.npz"),
+               "-o", str(out), *args])  # fmt: skip
+    assert rc == 0
+    cfg = load_config(out)
+    rep = json.loads((tmp_path / "sonar_mounting_report.json").read_text())
+    assert rep["result"] == "converged"
+    _check_mounting(rep["values"], rep["sigma"], rep["observable"])
+    np.testing.assert_allclose(cfg.sonar.lever_arm_frd, TRUE.lever_arm_frd, atol=0.05)
+    np.testing.assert_allclose(cfg.sonar.mounting_rpy_deg[1:], np.degrees(TRUE.rpy_rad[1:]), atol=0.2)
+    assert cfg.sonar.mounting_rpy_deg[0] == pytest.approx(0.5, abs=1e-6)  # roll: unobservable, kept
+    head = out.read_text().splitlines()[:8]
+    assert any("roll" in h and "not observable" in h for h in head)
+    assert rep["inputs"][str(tmp_path / "pass0.mcap")]["navigation"].endswith("nav0.npz")
+    assert len(rep["covariance"]) == 6 and rep["targets_used"] >= 5
+    assert yaml.safe_load(out.read_text())["sonar"]["resolution_m"] == 0.05
+
+
+def test_calibrate_cli_sonar_mounting_bad_input(tmp_path):
+    from jaxslam.cli.main import main
+
+    p = tmp_path / "x.mcap"
+    p.write_bytes(b"not an mcap")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("sonar:\n  resolution_m: 0.05\n")
+    base = ["-q", "calibrate", str(p), "--what", "sonar-mounting", "-c", str(cfg), "-o", str(tmp_path / "o.yaml")]
+    assert main(base + ["--nav", "a.npz", "--nav", "b.npz"]) == 2  # two --nav for one file
+    assert main(["-q", "calibrate", str(p), "--what", "sonar-mounting,biases", "-o", str(tmp_path / "o.yaml")]) == 2
+    assert main(base + ["--seabed-depth", "20", "--bathymetry", "g.npz"]) == 2
+    assert main(base) == 2  # unreadable sonar file
+    assert not (tmp_path / "o.yaml").exists() and not (tmp_path / "sonar_mounting_report.json").exists()

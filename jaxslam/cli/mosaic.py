@@ -27,7 +27,7 @@ from pathlib import Path
 
 from jaxslam.cli._args import int_at_least, positive_float
 
-__all__ = ["register", "run", "make_mosaic"]
+__all__ = ["register", "run", "make_mosaic", "load_pings_and_poses"]
 
 log = logging.getLogger("jaxslam.mosaic")
 
@@ -85,7 +85,6 @@ def make_mosaic(sonar: Path, out: Path, cfg, *, nav=None, resolution_m=None, win
     from jaxslam.io.errors import InputError
     from jaxslam.io.outputs import is_output_dir
     from jaxslam.sonar import maps, mosaic, swath
-    from jaxslam.sonar.io import read_sonar
     from jaxslam.sonar.types import SonarMounting
 
     t0 = time.perf_counter()
@@ -94,24 +93,7 @@ def make_mosaic(sonar: Path, out: Path, cfg, *, nav=None, resolution_m=None, win
     sc = cfg.sonar
     res = float(resolution_m) if resolution_m is not None else float(sc.resolution_m)
     mounting = SonarMounting(np.asarray(sc.lever_arm_frd, np.float64), np.radians(np.asarray(sc.mounting_rpy_deg, np.float64)))
-    is_mcap = sonar.is_dir() or sonar.suffix.lower() == ".mcap"
-    pings = read_sonar(sonar, topic=sc.topic if is_mcap else None)
-    counts = dict(pings.counts)
-    rejected = {k[len("rejected_"):]: int(v) for k, v in counts.items() if k.startswith("rejected_") and v}
-
-    if nav is not None:
-        poses, inside = maps.poses_from_estimates(nav, pings.stamp_ns)
-        n_out = int((~inside).sum())
-        if n_out:
-            rejected["outside_navigation"] = n_out
-        if not inside.any():
-            raise InputError(f"no ping lies inside the time span of the navigation estimates {nav}", file=sonar, kind="time")
-        pings = maps.select_pings(pings, inside)
-        poses = maps.subset_poses(poses, inside)
-        nav_source = str(nav)
-    else:
-        poses = maps.poses_from_file_navigation(pings)
-        nav_source = "file navigation"
+    pings, poses, rejected, counts, nav_source = load_pings_and_poses(sonar, cfg, nav)
 
     sw, bottom = swath.process_swaths(pings, res, min_range_m=float(sc.blind_zone_m))
     has_cells = sw.port_valid.any(axis=1) | sw.starboard_valid.any(axis=1)
@@ -165,6 +147,34 @@ def make_mosaic(sonar: Path, out: Path, cfg, *, nav=None, resolution_m=None, win
         summary["seconds"] = round(time.perf_counter() - t0, 3)
         atomic_write_text(tmp / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     return summary
+
+
+
+def load_pings_and_poses(sonar: Path, cfg, nav=None, origin_lla=None):
+    """Read the pings of ``sonar`` (topic ``cfg.sonar.topic`` for MCAP) and their vehicle poses:
+    the ``nav`` estimates (``estimates.npz`` of ``jaxslam reprocess``) interpolated to the ping
+    times, pings outside their span counted as ``outside_navigation``; otherwise the file's own
+    navigation (about ``origin_lla`` when given, else the first ping). Returns ``(pings, poses,
+    rejected, reader_counts, nav_source)``."""
+    from jaxslam.io.errors import InputError
+    from jaxslam.sonar import maps
+    from jaxslam.sonar.io import read_sonar
+
+    is_mcap = sonar.is_dir() or sonar.suffix.lower() == ".mcap"
+    pings = read_sonar(sonar, topic=cfg.sonar.topic if is_mcap else None)
+    counts = dict(pings.counts)
+    rejected = {k[len("rejected_"):]: int(v) for k, v in counts.items() if k.startswith("rejected_") and v}
+    if nav is not None:
+        poses, inside = maps.poses_from_estimates(nav, pings.stamp_ns)
+        n_out = int((~inside).sum())
+        if n_out:
+            rejected["outside_navigation"] = n_out
+        if not inside.any():
+            raise InputError(f"no ping lies inside the time span of the navigation estimates {nav}", file=sonar, kind="time")
+        pings = maps.select_pings(pings, inside)
+        poses = maps.subset_poses(poses, inside)
+        return pings, poses, rejected, counts, str(nav)
+    return pings, maps.poses_from_file_navigation(pings, origin_lla), rejected, counts, "file navigation"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -70,6 +70,10 @@ __all__ = [
     "TargetObservations",
     "predicted_range",
     "calibrate_mounting",
+    "EdgeDetector",
+    "observe_targets",
+    "merge_landmarks",
+    "calibrate_surveys",
 ]
 
 MOUNTING_NAMES = ("lever_x", "lever_y", "lever_z", "roll", "pitch", "yaw")
@@ -344,3 +348,272 @@ def _initial_targets(P, R, ping, tgt, obs, lever, rpy, seabed, T):
         jnp.asarray(np.asarray(obs.height_m, np.float64)), seabed_j,
     )  # fmt: skip
     return np.asarray(ne)
+
+
+# ----------------------------------------------------------- observations from the pings
+
+
+@dataclasses.dataclass(frozen=True)
+class EdgeDetector:
+    """Leading-edge detection of a target's highlight in the raw pings (:func:`observe_targets`).
+
+    For a target predicted (eq. C1, initial mounting, landmark position) at slant range ``r_p``
+    and along-track offset ``u`` on a ping, the ping is searched when ``|u| < rho + gate_along_m``;
+    the gate is ``r_p +- gate_range_m`` on the side the target is on.  The background is the
+    median of the ``background_m`` of samples just before the gate and the gate itself (the
+highlight and shadow are a small part of it); the leading edge is the first
+    sample of the gate that starts a run of ``consecutive`` samples above ``threshold`` times the
+    background, taken at that sample's near edge (``j dr``).  The observation's range sigma is
+    ``hypot(range_sigma_m, dr / sqrt(12))`` (detector jitter and quantisation)."""
+
+    gate_range_m: float = 1.0
+    gate_along_m: float = 1.0
+    background_m: float = 1.0
+    threshold: float = 4.0
+    consecutive: int = 2
+    range_sigma_m: float = 0.02
+
+
+_predict_grid = jax.jit(
+    jax.vmap(jax.vmap(predicted_range, in_axes=(0, 0, None, None, None, None)), in_axes=(None, None, None, None, 0, 0))
+)
+
+
+def _target_centres(targets_ne, height_m, seabed) -> np.ndarray:
+    seabed_j = Bathymetry(*(jnp.asarray(a, jnp.float64) for a in seabed)) if isinstance(seabed, Bathymetry) else jnp.float64(seabed)
+    ne = jnp.asarray(targets_ne, jnp.float64).reshape(-1, 2)
+    depth = jax.vmap(lambda q: _depth(seabed_j, q))(ne)
+    return np.asarray(jnp.concatenate([ne, (depth - jnp.asarray(height_m, jnp.float64))[:, None]], axis=1))
+
+
+def observe_targets(
+    pings,
+    poses: PingPoses,
+    targets_ne: np.ndarray,
+    radius_m: np.ndarray,
+    height_m: np.ndarray,
+    seabed: Union[float, Bathymetry],
+    mounting: SonarMounting = SonarMounting(),
+    detector: EdgeDetector = EdgeDetector(),
+    first_return_m: Optional[np.ndarray] = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Leading edges of T targets in the raw pings (:class:`EdgeDetector`), gated with the
+    geometry predicted from the initial ``mounting`` and the approximate ``targets_ne`` (T, 2)
+    (e.g. landmark positions from the local maps).  Only the association comes from the
+    prediction; the range is measured on the echo.
+
+    pings: :class:`~jaxslam.sonar.types.SideScanPings` (P pings) with ``poses`` at their stamps;
+    first_return_m: (P, 2) first bottom return per channel (default: bottom tracking of the
+    pings, :func:`jaxslam.sonar.swath.track_bottom`); gates whose background window would reach
+    into the water column are skipped.  Returns ``(ping, side, slant_range_m, target, sigma_m)`` arrays of the N observations."""
+    P = np.asarray(poses.p_ned, np.float64)
+    R = np.asarray(poses.R_ned_frd, np.float64)
+    if P.shape[0] != pings.n_pings:
+        raise ValueError(f"{pings.source or 'pings'}: {pings.n_pings} pings but {P.shape[0]} poses")
+    radius = np.asarray(radius_m, np.float64).reshape(-1)
+    centres = _target_centres(targets_ne, height_m, seabed)
+    lever = jnp.asarray(mounting.lever_arm_frd, jnp.float64)
+    rpy = jnp.asarray(mounting.rpy_rad, jnp.float64)
+    rp, u = (np.asarray(a) for a in _predict_grid(jnp.asarray(P), jnp.asarray(R), lever, rpy, jnp.asarray(centres), jnp.asarray(radius)))
+    p_s, R_ns = (np.asarray(a) for a in geometry.transducer_poses(P, R, (lever, rpy)))
+    # side: sign of the centre's sonar-frame y (T, P)
+    y_s = np.einsum("pj,tpj->tp", R_ns[:, :, 1], centres[:, None, :] - p_s[None])
+    S = pings.port.shape[1]
+    dr = np.asarray(pings.slant_range_m, np.float64) / S  # (P,) sample spacing
+    if first_return_m is None:
+        from jaxslam.sonar.swath import track_bottom
+
+        first_return_m = track_bottom(pings).first_return_m
+    first = np.asarray(first_return_m, np.float64)
+    det = detector
+    rows = []
+    for t, i in zip(*np.nonzero(np.abs(u) < radius[:, None] + det.gate_along_m)):
+        side = 1.0 if y_s[t, i] > 0 else -1.0
+        e = np.asarray(pings.starboard[i] if side > 0 else pings.port[i], np.float64)
+        j0 = int(np.floor((rp[t, i] - det.gate_range_m) / dr[i]))
+        j1 = int(np.ceil((rp[t, i] + det.gate_range_m) / dr[i]))
+        b0 = j0 - max(1, int(round(det.background_m / dr[i])))
+        # the background window must be seabed: a gate reaching into the water column (a target
+        # near nadir) would compare the highlight with the dark water and trigger on the bottom
+        fr = first[i, 1 if side > 0 else 0]
+        if not np.isfinite(fr) or b0 * dr[i] < fr or j1 + det.consecutive > S:
+            continue
+        bg = float(np.median(e[b0:j1]))
+        if not (bg > 0.0 and np.isfinite(bg)):
+            continue
+        above = e[j0 : j1 + det.consecutive] > det.threshold * bg
+        run = np.ones(j1 - j0, bool)
+        for k in range(det.consecutive):
+            run &= above[k : k + j1 - j0]
+        hit = np.nonzero(run)[0]
+        if hit.size == 0:
+            continue
+        rows.append((i, side, (j0 + hit[0]) * dr[i], t, float(np.hypot(det.range_sigma_m, dr[i] / np.sqrt(12.0)))))
+    if not rows:
+        z = np.zeros(0)
+        return z.astype(np.int64), z, z, z.astype(np.int64), z
+    a = np.array(rows)
+    return a[:, 0].astype(np.int64), a[:, 1], a[:, 2], a[:, 3].astype(np.int64), a[:, 4]
+
+
+def merge_landmarks(positions: list[np.ndarray], merge_radius_m: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy clustering of landmark positions of several surveys (each (K_s, 2) north, east):
+    a position within ``merge_radius_m`` of a cluster's mean joins it.  Returns ``(centres (C, 2),
+    counts (C,))`` (how many landmarks each cluster holds)."""
+    centres: list[np.ndarray] = []
+    members: list[list[np.ndarray]] = []
+    for pos in positions:
+        for p in np.asarray(pos, np.float64).reshape(-1, 2):
+            if centres:
+                d = np.linalg.norm(np.stack(centres) - p, axis=1)
+                k = int(d.argmin())
+                if d[k] < merge_radius_m:
+                    members[k].append(p)
+                    centres[k] = np.mean(members[k], axis=0)
+                    continue
+            centres.append(p.copy())
+            members.append([p])
+    if not centres:
+        return np.zeros((0, 2)), np.zeros(0, np.int64)
+    return np.stack(centres), np.array([len(m) for m in members], np.int64)
+
+
+def calibrate_surveys(
+    surveys: list,
+    seabed: Union[float, Bathymetry],
+    initial: SonarMounting = SonarMounting(),
+    *,
+    radius_m: float = 0.0,
+    height_m: Optional[float] = None,
+    resolution_m: float = 0.05,
+    window_pings: int = 120,
+    detector: EdgeDetector = EdgeDetector(),
+    merge_radius_m: float = 1.5,
+    min_observations: int = 8,
+    min_passes: int = 2,
+    target_chi2_ratio: float = 4.0,
+    rounds: int = 2,
+    progress=None,
+    **calibrate_kw,
+) -> dict:
+    """Sonar mounting from the surveys alone (issue 6, part 6): detections -> associations ->
+    re-observations -> :func:`calibrate_mounting`, in ``rounds`` rounds.
+
+    Each round, with the current mounting (``initial`` in the first):
+
+    1. every survey ``(pings, poses)`` is turned into local maps
+       (:func:`jaxslam.sonar.swath.process_swaths`, :func:`jaxslam.sonar.maps.build_local_maps`)
+       and its object landmarks detected and associated across its maps (JCBB,
+       :func:`jaxslam.sonar.mosaic.collect_landmarks`);
+    2. the landmarks of all surveys are merged (:func:`merge_landmarks`): one target per cluster;
+    3. each target's leading edges are measured in the raw pings (:func:`observe_targets`, gated
+       by the current mounting); targets with fewer than ``min_observations`` observations or
+       seen on fewer than ``min_passes`` passes (runs of consecutive pings) are dropped;
+    4. the mounting and the target positions are fitted; while the worst target's mean squared
+       whitened range residual exceeds ``target_chi2_ratio`` (not a compact object of radius
+       ``radius_m``: a seabed patch, two objects merged, a wrong association) it is dropped and
+       the fit repeated.
+
+    The first round's mounting can be off by what the initial error does to the gates and the
+    landmark positions; the second round re-detects with the corrected mounting (sharper maps,
+    landmarks where the objects are, gates around the right ranges) and refits from there.  The
+    fit's prior stays centred on ``initial`` (:func:`calibrate_mounting`), so the unobservable
+    roll keeps its initial value.
+
+    Targets are spheres of ``radius_m`` (calibration spheres; 0: point reflectors) whose centre
+    stands ``height_m`` (default ``radius_m``) above the seabed.  ``progress`` (optional) is
+    called with a short message per stage.  Returns the dict of :func:`calibrate_mounting` plus
+    ``targets_used``, ``targets_dropped`` (position -> reason), ``landmarks_per_survey``,
+    ``target_mean_sq_residual`` and ``rounds``."""
+    from jaxslam.sonar import maps as maps_mod
+    from jaxslam.sonar import mosaic, swath
+
+    if not surveys:
+        raise ValueError("sonar mounting calibration: no survey given")
+    height = float(radius_m if height_m is None else height_m)
+    swaths, bottoms = [], []
+    for pings, _ in surveys:
+        sw, bt = swath.process_swaths(pings, resolution_m)
+        swaths.append(sw)
+        bottoms.append(bt.first_return_m)
+    first = surveys[0][1]
+    offsets = np.cumsum([0] + [pg.n_pings for pg, _ in surveys])
+    poses_all = PingPoses(
+        np.arange(offsets[-1]), first.origin_lla,
+        np.concatenate([np.asarray(p.p_ned, np.float64) for _, p in surveys]),
+        np.concatenate([np.asarray(p.R_ned_frd, np.float64) for _, p in surveys]),
+    )  # fmt: skip
+    prior = dict(calibrate_kw)
+    current = initial
+    say = progress or (lambda msg: None)
+    for rnd in range(rounds):
+        per_survey, landmark_pos = [], []
+        for sw, (pings, poses) in zip(swaths, surveys):
+            layers = maps_mod.build_local_maps(sw, poses, current, maps_mod.MapConfig(resolution_m=resolution_m, window_pings=window_pings))
+            found, _ = mosaic.collect_landmarks(layers)
+            landmark_pos.append(np.array([f.p_ned for f in found]).reshape(-1, 2))
+            per_survey.append(len(found))
+        centres, _ = merge_landmarks(landmark_pos, merge_radius_m)
+        say(f"round {rnd + 1}: {sum(per_survey)} landmarks, {centres.shape[0]} targets")
+        if centres.shape[0] == 0:
+            raise ValueError("sonar mounting calibration: no landmark was detected in the surveys")
+        T = centres.shape[0]
+        cols = [[] for _ in range(5)]
+        for k, (pings, poses) in enumerate(surveys):
+            got = observe_targets(pings, poses, centres, np.full(T, radius_m), np.full(T, height), seabed, current, detector, bottoms[k])
+            got = (got[0] + offsets[k],) + got[1:]
+            for c, v in zip(cols, got):
+                c.append(v)
+        ping, side, r, tgt, sig = (np.concatenate(c) for c in cols)
+        dropped, keep_t = {}, []
+        for t in range(T):
+            pt = np.sort(ping[tgt == t])
+            passes = 0 if pt.size == 0 else 1 + int(np.sum(np.diff(pt) > 3))
+            if pt.size < min_observations:
+                dropped[t] = f"{pt.size} observations (< {min_observations})"
+            elif passes < min_passes:
+                dropped[t] = f"seen on {passes} pass(es) (< {min_passes})"
+            else:
+                keep_t.append(t)
+        if not keep_t:
+            raise ValueError(f"sonar mounting calibration: no target was re-observed well enough ({dropped})")
+
+        def fit(targets):
+            sel = np.isin(tgt, targets)
+            index = {t: k for k, t in enumerate(targets)}
+            obs = TargetObservations(
+                ping[sel], side[sel], r[sel], np.array([index[t] for t in tgt[sel]], np.int64),
+                np.full(len(targets), radius_m), np.full(len(targets), height), sig[sel],
+            )  # fmt: skip
+            o = calibrate_mounting(poses_all, obs, seabed, initial, initial_targets_ne=centres[targets], **prior)
+            return o, _target_residuals(poses_all, obs, seabed, o)
+
+        out, msr = fit(keep_t)
+        while len(keep_t) > 2 and msr.max() > target_chi2_ratio:
+            worst = int(np.argmax(msr))
+            dropped[keep_t[worst]] = f"mean squared whitened residual {msr[worst]:.1f} (> {target_chi2_ratio})"
+            keep_t = keep_t[:worst] + keep_t[worst + 1 :]
+            out, msr = fit(keep_t)
+        current = out["mounting"]
+        say(f"round {rnd + 1}: {len(keep_t)} targets used, {out['n_observations']} observations")
+    out = dict(out)
+    out["targets_used"] = len(keep_t)
+    out["targets_dropped"] = {f"{centres[t][0]:.2f},{centres[t][1]:.2f}": why for t, why in dropped.items()}
+    out["landmarks_per_survey"] = per_survey
+    out["target_mean_sq_residual"] = [float(m) for m in msr]
+    out["rounds"] = int(rounds)
+    return out
+
+
+def _target_residuals(poses, obs, seabed, out) -> np.ndarray:
+    """(T,) mean squared whitened range residual of each target at the fitted mounting."""
+    m = out["mounting"]
+    T = obs.n_targets
+    centres = _target_centres(out["targets_ne"], obs.height_m, seabed)
+    P = jnp.asarray(np.asarray(poses.p_ned, np.float64)[obs.ping])
+    R = jnp.asarray(np.asarray(poses.R_ned_frd, np.float64)[obs.ping])
+    f = jax.vmap(predicted_range, in_axes=(0, 0, None, None, 0, 0))
+    rp, _ = f(P, R, jnp.asarray(m.lever_arm_frd), jnp.asarray(m.rpy_rad), jnp.asarray(centres[obs.target]), jnp.asarray(np.asarray(obs.radius_m)[obs.target]))
+    w = (np.asarray(obs.slant_range_m) - np.asarray(rp)) / np.broadcast_to(np.asarray(obs.sigma_m, np.float64), obs.ping.shape)
+    w = np.minimum(w * w, 25.0)  # outliers the fit rejected count as 5 sigma, not more
+    return np.array([np.mean(w[obs.target == t]) for t in range(T)])
