@@ -13,6 +13,11 @@
   and within 0.1 m of the oracle inliers-only solution; every wrong association is switched off
   (< 0.1; about 1e-4 here) and every correct one kept (> 0.5); plain least squares with the wrong
   associations is worse than dead reckoning itself (about 8.5 m RMS).
+* The same survey pinged at 5 Hz and closed from the data itself (`jaxslam.sonar.closures`):
+  rendered pings -> local maps on the dead-reckoned trajectory -> object detections -> JCBB
+  across maps -> layover-aware landmark factors -> switchable LM. Associations are scored
+  against truth (pairwise precision / recall), and the trajectory error against dead reckoning
+  and against the plain point-landmark model on the same detections.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import pytest
 
 from _fd import assert_jacobian_matches
 from jaxslam.smoother import robust_factors as rf
+from jaxslam.sonar import closures as CL
 from jaxslam.sonar import sim, slam
 
 
@@ -137,3 +143,119 @@ def test_loop_closures_reduce_dead_reckoning_error(survey):
     # plain least squares with the wrong associations is worse than switchable and than DR
     assert rmse["least_squares"] > 3.0 * rmse["switchable"]
     assert rmse["least_squares"] > rmse_dr
+
+
+# --------------------------------------------------------- loop closures from detections
+
+
+def test_sidescan_landmark_factor_geometry_and_jacobians():
+    """The layover-aware observation against the 3D slant-range geometry, its rho = zeta = 0
+    limit against the point landmark, and the Jacobians (jacfwd) against central differences."""
+    rng = np.random.default_rng(3)
+    lever = np.array([0.3, -0.1])
+    for k in range(6):
+        (x, y), th = rng.normal(size=2) * 20.0, rng.uniform(-np.pi, np.pi)
+        X = _pose(x, y, th)
+        side = 1.0 if k % 2 else -1.0
+        q_true = np.array([rng.normal() * 2.0, side * rng.uniform(5.0, 25.0)])  # centre, from the transducer
+        zeta, rho, h = rng.uniform(0.2, 1.5), rng.uniform(0.0, 0.6), rng.uniform(5.0, 12.0)
+        R = X[:2, :2]
+        l = np.r_[R @ (q_true + lever) + np.array([x, y]), zeta, rho]
+        # the highlight point: rho nearer across track, zeta up; its slant range mapped flat
+        g_hl = abs(q_true[1]) - rho
+        r = math.hypot(g_hl, h - zeta)
+        want = lever + np.array([q_true[0], side * math.sqrt(r * r - h * h)])
+        got = np.asarray(CL.sidescan_observation(jnp.asarray(X), jnp.asarray(l), h, jnp.asarray(lever)))
+        np.testing.assert_allclose(got, want, atol=1e-10)
+        l0 = l.copy()
+        l0[2:] = 0.0
+        z = rng.normal(size=2)
+        flat = np.asarray(CL.SIDESCAN_LANDMARK.residual((jnp.asarray(X), jnp.asarray(l0)), jnp.asarray(np.r_[z, h, 0.0, 0.0])))
+        np.testing.assert_allclose(flat, np.asarray(slam.landmark_residual(jnp.asarray(X), jnp.asarray(l0[:2]), jnp.asarray(z))), atol=1e-10)
+        params = jnp.asarray(np.r_[z, h, lever])
+        assert_jacobian_matches(CL.SIDESCAN_LANDMARK, (jnp.asarray(X), jnp.asarray(l)), params, atol=1e-6)
+        sw = jnp.asarray([rng.uniform(0.0, 1.5)])
+        assert_jacobian_matches(CL.switchable_sidescan_kind("linear"), (jnp.asarray(X), jnp.asarray(l), sw), params, atol=1e-6)
+
+
+def test_dead_reckoning_covariance_matches_monte_carlo():
+    """The propagated dead-reckoning covariance (white odometry noise + constant heading-rate and
+    scale biases) against the spread of 400 simulated dead-reckoned runs of one trajectory."""
+    t = np.arange(0.0, 120.0, 2.0)
+    X = np.stack([_pose(1.5 * ti, 3.0 * math.sin(ti / 30.0), 0.05 * math.cos(ti / 30.0)) for ti in t])
+    rng = np.random.default_rng(11)
+    ends = []
+    for _ in range(400):
+        spec = slam.DeadReckoningSpec(heading_rate_bias_rad_s=float(rng.normal() * math.radians(0.02)), scale_bias=float(rng.normal() * 0.01))
+        _, _, Xd = slam.simulate_dead_reckoning(X, t, spec, rng)
+        e = Xd[-1] @ np.linalg.inv(X[-1])  # rotation part: the heading error
+        dp = Xd[-1, :2, 2] - X[-1, :2, 2]  # position error (the covariance's dn, de)
+        ends.append([dp[0], dp[1], math.atan2(e[1, 0], e[0, 0])])
+    ends = np.array(ends)
+    spec0 = slam.DeadReckoningSpec(heading_rate_bias_rad_s=0.0, scale_bias=0.0)
+    _, zs, _ = slam.simulate_dead_reckoning(X, t, spec0, rng)
+    C = CL.dead_reckoning_covariance(X, t, zs, heading_rate_bias_sigma=math.radians(0.02), scale_bias_sigma=0.01)[-1]
+    mc = np.cov(ends.T)
+    # 400 runs: sample standard deviations within ~10 %; the model is first order
+    np.testing.assert_allclose(np.sqrt(np.diag(C)), np.sqrt(np.diag(mc)), rtol=0.2)
+    assert abs(C[1, 2] / np.sqrt(C[1, 1] * C[2, 2]) - mc[1, 2] / np.sqrt(mc[1, 1] * mc[2, 2])) < 0.15
+
+
+@pytest.fixture(scope="module")
+def detected():
+    rng = np.random.default_rng(5)
+    ne = [(n, 20.0 * k + e) for k in range(4) for n, e in zip(np.linspace(5, 55, 5) + rng.uniform(-3, 3, 5), rng.uniform(4, 16, 5))]
+    targets = tuple(sim.Target("cylinder", float(n), float(e), (0.5, 1.0)) for n, e in ne)
+    scenario = sim.SideScanScenario(
+        seabed=sim.SeabedSpec(extent_n=(-35.0, 95.0), extent_e=(-35.0, 115.0), reflectivity_resolution_m=0.5),
+        survey=sim.SurveySpec(n_lines=5, line_length_m=60.0, line_spacing_m=20.0, ping_rate_hz=5.0),
+        sonar=sim.SonarSpec(n_samples=512),
+        targets=targets,
+    )
+    s = sim.simulate_sidescan(scenario)
+    tr = s.truth
+    kf = slam.keyframes(tr.poses.p_ned.shape[0], 10)
+    X = slam.se2_from_ned(tr.poses.p_ned[kf], tr.poses.R_ned_frd[kf])
+    t_s = (tr.poses.stamp_ns[kf] - tr.poses.stamp_ns[0]) * 1e-9
+    spec = slam.DeadReckoningSpec(heading_rate_bias_rad_s=math.radians(0.03), scale_bias=0.01)
+    Z, zs, Xdr = slam.simulate_dead_reckoning(X, t_s, spec, np.random.default_rng(0))
+    C = CL.dead_reckoning_covariance(Xdr, t_s, zs, heading_rate_bias_sigma=math.radians(0.03), scale_bias_sigma=0.01)
+    pdr = CL.dead_reckoned_ping_poses(tr.poses, kf, X, Xdr, C)
+    obs = CL.observations_from_maps(s.pings, pdr, tr.mounting, kf, Xdr, CL.line_windows(tr.line))
+    tgt = CL.true_targets_of(obs, pdr, tr.poses, tr.target_base_ned)  # evaluation only
+    q = CL.association_quality(obs.assoc, tgt)
+    pb = slam.LoopClosureProblem(X, Xdr, Z, zs, tr.line[kf], obs.keyframe, tgt, obs.assoc, obs.z, obs.sigma, q["wrong"], tr.target_base_ned[:, :2])
+    return tr, kf, pb, obs, tgt, q
+
+
+def test_loop_closures_from_detections(detected):
+    tr, kf, pb, obs, tgt, q = detected
+    n_t = tr.target_base_ned.shape[0]
+    print(f"\n{obs.z.shape[0]} detections in {obs.n_maps} maps, {obs.associations_accepted} associations; "
+          f"precision {q['precision']:.2f} recall {q['recall']:.2f}; {int((tgt < 0).sum())} of no target")
+    # detections: most are of real targets, most targets found, most re-observations associated
+    assert obs.n_maps == 5
+    assert np.mean(tgt >= 0) > 0.9
+    assert np.unique(tgt[tgt >= 0]).size >= 0.8 * n_t
+    assert q["precision"] > 0.85 and q["recall"] > 0.8
+    assert obs.associations_accepted >= 15
+    rmse_dr = slam.position_rmse(pb.dead_reckoned, pb.truth)
+    layover = CL.build_sidescan_graph(pb, tr.altitude_m[kf], tr.mounting.lever_arm_frd[:2])
+    res = slam.solve_loop_closures(pb, "switchable", layover)
+    point = slam.solve_loop_closures(pb, "switchable", slam.build_graph(pb))
+    rmse, rmse_point = slam.position_rmse(res.poses, pb.truth), slam.position_rmse(point.poses, pb.truth)
+    last = pb.line == pb.line.max()
+    end_dr = np.linalg.norm(pb.dead_reckoned[last, :2, 2] - pb.truth[last, :2, 2], axis=1).mean()
+    end = np.linalg.norm(res.poses[last, :2, 2] - pb.truth[last, :2, 2], axis=1).mean()
+    print(f"RMSE dead reckoning {rmse_dr:.2f} m, layover-aware {rmse:.2f} m, point landmarks {rmse_point:.2f} m; last line {end_dr:.2f} -> {end:.2f} m")
+    assert res.solution.result == "converged"
+    assert rmse_dr > 2.5
+    assert rmse < 0.7 * rmse_dr  # 3.35 -> 1.99 m here
+    assert end < 0.65 * end_dr  # 6.0 -> 3.3 m
+    # the layover bias matters: plain point landmarks on the same detections gain far less
+    assert rmse < 0.8 * rmse_point
+    # landmark footprints where the targets are (the associated real ones)
+    ok = np.array([np.sum(pb.obs_assoc == a) >= 2 and np.all(tgt[pb.obs_assoc == a] >= 0) for a in res.landmark_ids])
+    t_of = np.array([np.bincount(tgt[pb.obs_assoc == a][tgt[pb.obs_assoc == a] >= 0]).argmax() if np.any(tgt[pb.obs_assoc == a] >= 0) else -1 for a in res.landmark_ids])
+    err = np.linalg.norm(res.landmarks[ok, :2] - tr.target_base_ned[t_of[ok], :2], axis=1)
+    assert ok.sum() >= 10 and np.median(err) < 1.5 * rmse

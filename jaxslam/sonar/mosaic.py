@@ -67,6 +67,7 @@ __all__ = [
     "blend_weight",
     "build_mosaic",
     "MosaicLandmark",
+    "associate_map_detections",
     "collect_landmarks",
     "landmarks_geojson",
     "write_mosaic_files",
@@ -301,17 +302,22 @@ def _side(layer: MapLayers, px: np.ndarray) -> str:
     return "starboard" if s > 0 else "port"
 
 
-def collect_landmarks(layers: Sequence[MapLayers], detector=None, noise=None, prob: float = 0.95) -> tuple[list[MosaicLandmark], int]:
-    """Objects of every local map, associated map by map (module notes).
+def associate_map_detections(layers: Sequence[MapLayers], detector=None, noise=None, prob: float = 0.95):
+    """Objects of every local map, associated map by map (module notes): each map's detections
+    are matched to the landmarks so far by JCBB on their joint covariance (detections of one map
+    are correlated through its pose), matched ones fused, the others start new landmarks.
 
-    Returns ``(landmarks, associations_accepted)``."""
+    Returns ``(found, per_map, associations_accepted)``: ``found`` the landmarks as dicts (``p``,
+    ``cov``, ``maps``, ``score``, ``size``, ``side``); ``per_map`` one ``(layer index,
+    Landmarks, landmark index (N,))`` per map with detections."""
     from jaxslam.sonar import association, landmarks as lmk
 
     detector = detector or lmk.ObjectDetector()
     noise = noise or lmk.DetectionNoise()
     found: list[dict] = []
+    per_map = []
     accepted = 0
-    for layer in layers:
+    for li, layer in enumerate(layers):
         if not layer.map.valid.any():
             continue
         det = lmk.detect_objects(layer.map, detector, noise)
@@ -323,6 +329,7 @@ def collect_landmarks(layers: Sequence[MapLayers], detector=None, noise=None, pr
             hc = np.stack([f["cov"] for f in found])
             prob_ = association.AssociationProblem.from_blocks(det.p_ned, det.joint_covariance(), h, hc)
             assign = association.jcbb(prob_, prob=prob, max_nodes=20_000).assignment
+        ids = np.empty(len(det), np.int64)
         for i in range(len(det)):
             j = int(assign[i])
             if j >= 0:
@@ -334,11 +341,22 @@ def collect_landmarks(layers: Sequence[MapLayers], detector=None, noise=None, pr
                 f["score"] = max(f["score"], float(det.score[i]))
                 f["size"] = max(f["size"], float(det.size_px[i]))
                 accepted += 1
+                ids[i] = j
             else:
                 found.append(
                     {"p": det.p_ned[i].copy(), "cov": det.cov[i].copy(), "maps": [layer.map.map_id], "score": float(det.score[i]),
                      "size": float(det.size_px[i]), "side": _side(layer, det.pixel[i])}
                 )  # fmt: skip
+                ids[i] = len(found) - 1
+        per_map.append((li, det, ids))
+    return found, per_map, accepted
+
+
+def collect_landmarks(layers: Sequence[MapLayers], detector=None, noise=None, prob: float = 0.95) -> tuple[list[MosaicLandmark], int]:
+    """Objects of every local map, associated map by map (:func:`associate_map_detections`).
+
+    Returns ``(landmarks, associations_accepted)``."""
+    found, _, accepted = associate_map_detections(layers, detector, noise, prob)
     out = [MosaicLandmark(f["p"], f["cov"], tuple(f["maps"]), f["score"], f["size"], f["side"]) for f in found]
     return out, accepted
 

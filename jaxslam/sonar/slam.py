@@ -337,7 +337,8 @@ def _scaled(d: FactorData, w) -> FactorData:
 @dataclasses.dataclass(frozen=True)
 class LoopClosureGraph:
     """The analysed graph of a problem: odometry, plain landmark, switched landmark and switch
-    prior groups (in that order); values0 (dead reckoning, landmarks at the median of their
+    prior groups (in that order; further groups, e.g. landmark priors, follow and are kept as
+    they are by every method); values0 (dead reckoning, landmarks at the median of their
     dead-reckoned observations, switches at their prior); landmark_ids (L,) associated target of
     each landmark variable; psi: the switch function."""
 
@@ -345,6 +346,7 @@ class LoopClosureGraph:
     values0: Values
     landmark_ids: np.ndarray
     psi: str
+    landmark_type: object = LANDMARK2  # the landmark VarType (jaxslam.sonar.closures: LANDMARK4)
 
 
 def build_graph(pb: LoopClosureProblem, switch_sigma: float = 0.3, psi: rf.PsiName = "linear") -> LoopClosureGraph:
@@ -399,10 +401,10 @@ def solve_loop_closures(
         data = (D[0], _scaled(D[1], zero), _scaled(D[2], one), D[3])
     else:
         raise ValueError(f"unknown method {method!r}; choose 'least_squares', 'switchable' or 'inliers'")
-    sol = _solver.solve(graph, v0, lm, data=data)
+    sol = _solver.solve(graph, v0, lm, data=data + tuple(D[4:]))
     v = sol.values
     sw = rf.switch_weights(v, psi) if method == "switchable" else np.ones(M)
-    return LoopClosureResult(np.asarray(v[POSE2]), np.asarray(v[LANDMARK2]), lm_ids, sw, sol)
+    return LoopClosureResult(np.asarray(v[POSE2]), np.asarray(v[built.landmark_type]), lm_ids, sw, sol)
 
 
 def position_rmse(X: np.ndarray, X_true: np.ndarray) -> float:
