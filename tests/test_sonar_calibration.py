@@ -124,7 +124,7 @@ def test_mounting_recovered_from_zero(problem):
 def surveys():
     out = []
     for alt in (6.0, 10.0):
-        survey = sim.SurveySpec(n_lines=3, line_length_m=25.0, line_spacing_m=20.0, altitude_m=alt)
+        survey = sim.SurveySpec(n_lines=3, line_length_m=25.0, line_spacing_m=20.0, altitude_m=alt, roll_amp_rad=np.radians(2.0))
         targets = tuple(sim.Target("sphere", n, e, (RAD,)) for n, e in SPHERES)
         sonar = sim.SonarSpec(n_samples=N_SAMPLES, max_range_m=MAX_RANGE)
         out.append(sim.simulate_sidescan(sim.SideScanScenario(survey=survey, mounting=TRUE, targets=targets, sonar=sonar, seed=0)))
@@ -132,21 +132,32 @@ def surveys():
 
 
 def _check_mounting(values, sigma, observable, tol_sigma=3.0):
+    """Lever arm within 5 cm, pitch and yaw within 0.2 deg, all within 3 sigma; the roll (from the
+    beam pattern, the vehicle rolls 2 deg) within 3 sigma, which the seabed texture holds at about
+    0.8 deg on these two small surveys (test_roll_from_beam_pattern)."""
     truth = dict(zip(C.MOUNTING_NAMES, np.concatenate([TRUE.lever_arm_frd, TRUE.rpy_rad])))
-    assert {k for k, v in observable.items() if v} == {"lever_x", "lever_y", "lever_z", "pitch", "yaw"}
+    assert {k for k, v in observable.items() if v} == {"lever_x", "lever_y", "lever_z", "roll", "pitch", "yaw"}
     for k in ("lever_x", "lever_y", "lever_z", "pitch", "yaw"):
         err = values[k] - truth[k]
         assert abs(err) < (0.05 if k.startswith("lever") else np.radians(0.2)), (k, err)
         assert abs(err) < tol_sigma * sigma[k] + 0.005, (k, err, sigma[k])  # + 5 mm / 0.3 deg for model error
+    assert np.radians(0.1) < sigma["roll"] < np.radians(1.0)
+    assert abs(values["roll"] - truth["roll"]) < tol_sigma * sigma["roll"], (np.degrees(values["roll"]), np.degrees(sigma["roll"]))
 
 
 def test_mounting_recovered_from_detections(surveys):
     """Lever arm within 5 cm and pitch / yaw within 0.2 deg from a zero initial mounting (off by
-    0.3-0.4 m and 1.5-2 deg), with associations and ranges found in the data."""
+    0.3-0.4 m and 1.5-2 deg), with associations and ranges found in the data; roll from the beam
+    pattern within its 3 sigma (0.8 deg here: the 0.2 deg of the issue is not reached on surveys
+    this small)."""
     out = C.calibrate_surveys([(s.pings, s.truth.poses) for s in surveys], surveys[0].truth.seabed.bathymetry, SonarMounting(), radius_m=RAD)
     assert out["result"] == "converged"
     _check_mounting(out["values"], out["sigma"], out["observable"])
-    assert not out["observable"]["roll"] and out["values"]["roll"] == pytest.approx(0.0, abs=1e-9)
+    # the roll comes from the beam pattern (the ranges cannot see it): value and sigma are its
+    rb = out["roll_from_beam_pattern"]
+    assert rb["observable"] and len(rb["per_survey"]) == 2
+    assert out["values"]["roll"] == pytest.approx(rb["roll"], abs=np.radians(0.01))
+    assert out["sigma"]["roll"] == pytest.approx(rb["sigma"], rel=0.05)
     # the targets used are real spheres, found within 5 cm; at least 5 of the 7 were usable
     assert out["targets_used"] >= 5
     d = np.linalg.norm(out["targets_ne"][:, None, :] - np.array(SPHERES, float)[None], axis=2)
@@ -189,9 +200,11 @@ def test_calibrate_cli_sonar_mounting(surveys, tmp_path):
     _check_mounting(rep["values"], rep["sigma"], rep["observable"])
     np.testing.assert_allclose(cfg.sonar.lever_arm_frd, TRUE.lever_arm_frd, atol=0.05)
     np.testing.assert_allclose(cfg.sonar.mounting_rpy_deg[1:], np.degrees(TRUE.rpy_rad[1:]), atol=0.2)
-    assert cfg.sonar.mounting_rpy_deg[0] == pytest.approx(0.5, abs=1e-6)  # roll: unobservable, kept
+    # roll from the beam pattern (written with its sigma; from 0.5 deg in the given configuration)
+    assert cfg.sonar.mounting_rpy_deg[0] == pytest.approx(np.degrees(rep["values"]["roll"]), abs=1e-5)
+    assert rep["roll_from_beam_pattern"]["observable"]
     head = out.read_text().splitlines()[:8]
-    assert any("roll" in h and "not observable" in h for h in head)
+    assert any("sonar.roll" in h and "beam pattern" in h for h in head)
     assert rep["inputs"][str(tmp_path / "pass0.mcap")]["navigation"].endswith("nav0.npz")
     assert len(rep["covariance"]) == 6 and rep["targets_used"] >= 5
     assert yaml.safe_load(out.read_text())["sonar"]["resolution_m"] == 0.05
@@ -210,3 +223,38 @@ def test_calibrate_cli_sonar_mounting_bad_input(tmp_path):
     assert main(base + ["--seabed-depth", "20", "--bathymetry", "g.npz"]) == 2
     assert main(base) == 2  # unreadable sonar file
     assert not (tmp_path / "o.yaml").exists() and not (tmp_path / "sonar_mounting_report.json").exists()
+
+
+# ------------------------------------------------------------ roll from the beam pattern
+
+
+def _rolling_survey(texture, roll_amp_deg, seed=0):
+    survey = sim.SurveySpec(n_lines=3, line_length_m=60.0, line_spacing_m=20.0, altitude_m=8.0, roll_amp_rad=np.radians(roll_amp_deg))
+    seabed = sim.SeabedSpec(texture_contrast=texture)
+    sc = sim.SideScanScenario(survey=survey, mounting=TRUE, targets=(), seabed=seabed, sonar=sim.SonarSpec(n_samples=N_SAMPLES, max_range_m=MAX_RANGE), seed=seed)
+    return sim.simulate_sidescan(sc)
+
+
+def test_roll_from_beam_pattern():
+    """The mounting roll (1 deg) from the channels' intensity ratio while the vehicle rolls
+    (3 deg waves), with an unknown beam pattern, over the relief of a known bathymetry. On a
+    uniform seabed the estimator is unbiased to 0.15 deg; on the textured seabed (log-normal,
+    contrast 0.4, 1.5 m scale) the texture is the noise: its jackknife 1-sigma covers the error
+    and shrinks with the surveyed area (about 1 deg for these 180 m of line; 0.2 deg would need
+    about 25 times more). Without roll motion the roll is reported unobservable."""
+    # conditioned on the other mounting parameters (calibrate_surveys estimates the roll after a
+    # first range fit): an error of 0.4 m in the vertical lever arm biases it by about 0.1 deg
+    start = SonarMounting(TRUE.lever_arm_frd, np.array([0.0, TRUE.rpy_rad[1], TRUE.rpy_rad[2]]))
+    s = _rolling_survey(0.0, 3.0)
+    out = C.roll_from_beam_pattern(s.pings, s.truth.poses, start, s.truth.seabed.bathymetry)
+    assert out["observable"] and out["vehicle_roll_std"] > np.radians(1.5)
+    assert abs(out["roll"] - TRUE.rpy_rad[0]) < np.radians(0.15), np.degrees(out["roll"])
+    assert out["sigma"] < np.radians(0.2)
+    s = _rolling_survey(0.4, 3.0)
+    out = C.roll_from_beam_pattern(s.pings, s.truth.poses, start, s.truth.seabed.bathymetry)
+    err = out["roll"] - TRUE.rpy_rad[0]
+    assert out["observable"] and np.radians(0.2) < out["sigma"] < np.radians(2.0)
+    assert abs(err) < 3.0 * out["sigma"], (np.degrees(err), np.degrees(out["sigma"]))
+    s = _rolling_survey(0.4, 0.0)
+    out = C.roll_from_beam_pattern(s.pings, s.truth.poses, start, s.truth.seabed.bathymetry)
+    assert not out["observable"] and np.isnan(out["roll"])

@@ -11,9 +11,11 @@ report always has them) and ``tuning_report.json`` / ``.png`` beside it. Atomic,
 ``--nav estimates.npz`` (one per file, in order) or the files' own navigation. The sonar mounting
 (``sonar.lever_arm_frd``, ``sonar.mounting_rpy_deg``) is fitted to re-observed objects by
 :func:`jaxslam.sonar.calibration.calibrate_surveys` (landmarks in local maps, JCBB association,
-leading-edge ranges in the raw pings, Levenberg-Marquardt with 1-sigma); the configuration is
-written with the fitted values (unobservable components, e.g. roll, keep their initial value;
-1-sigma and observability as header comments) and ``sonar_mounting_report.json`` beside it.
+leading-edge ranges in the raw pings, Levenberg-Marquardt with 1-sigma; the roll, which ranges
+cannot see, from the channels' intensity ratio while the vehicle rolls:
+:func:`jaxslam.sonar.calibration.roll_from_beam_pattern`); the configuration is written with the
+fitted values (unobservable components keep their initial value; 1-sigma and observability as
+header comments) and ``sonar_mounting_report.json`` beside it.
 The seabed is the ``--bathymetry`` grid (``depth_m``, ``origin_ne``, ``spacing_m`` about the
 navigation origin), flat at ``--seabed-depth`` (NED z, m) or, without either, flat at the median
 bottom-tracked depth under the transducer (then the vertical lever arm is only as good as that
@@ -212,7 +214,8 @@ def run_sonar_mounting(args: argparse.Namespace, cfg) -> int:
     lines = ["jaxslam calibrate --what sonar-mounting: fitted sonar mounting (see sonar_mounting_report.json)"]
     for k in calibration.MOUNTING_NAMES:
         unit, f = ("m", 1.0) if k.startswith("lever") else ("deg", float(np.degrees(1.0)))
-        lines.append(f"sonar.{k}: {vals[k] * f:.4f} {unit}, 1-sigma {sig[k] * f:.4f} {unit}" + ("" if obs[k] else " (not observable: kept at its initial value)"))
+        how = " (from the beam pattern)" if k == "roll" and (res.get("roll_from_beam_pattern") or {}).get("observable") else ""
+        lines.append(f"sonar.{k}: {vals[k] * f:.4f} {unit}, 1-sigma {sig[k] * f:.4f} {unit}{how}" + ("" if obs[k] else " (not observable: kept at its initial value)"))
     report = {
         "command": "calibrate --what sonar-mounting",
         "sonar_files": [str(f) for f in files],
@@ -229,7 +232,8 @@ def run_sonar_mounting(args: argparse.Namespace, cfg) -> int:
         "targets_ne_m": np.asarray(res["targets_ne"]).tolist(),
         "targets_sigma_m": np.asarray(res["targets_sigma"]).tolist(),
         **{k: res[k] for k in ("chi2", "dof", "rms_residual_m", "n_observations", "n_rejected", "iterations", "result",
-                               "targets_used", "targets_dropped", "landmarks_per_survey", "target_mean_sq_residual", "rounds")},
+                               "targets_used", "targets_dropped", "landmarks_per_survey", "target_mean_sq_residual", "rounds",
+                               "roll_from_beam_pattern")},
         "seconds": round(time.perf_counter() - t0, 3),
     }
     js = out.parent / "sonar_mounting_report.json"

@@ -74,6 +74,7 @@ __all__ = [
     "observe_targets",
     "merge_landmarks",
     "calibrate_surveys",
+    "roll_from_beam_pattern",
 ]
 
 MOUNTING_NAMES = ("lever_x", "lever_y", "lever_z", "roll", "pitch", "yaw")
@@ -493,6 +494,7 @@ def calibrate_surveys(
     min_passes: int = 2,
     target_chi2_ratio: float = 4.0,
     rounds: int = 2,
+    roll: str = "beam_pattern",
     progress=None,
     **calibrate_kw,
 ) -> dict:
@@ -517,8 +519,13 @@ def calibrate_surveys(
     The first round's mounting can be off by what the initial error does to the gates and the
     landmark positions; the second round re-detects with the corrected mounting (sharper maps,
     landmarks where the objects are, gates around the right ranges) and refits from there.  The
-    fit's prior stays centred on ``initial`` (:func:`calibrate_mounting`), so the unobservable
-    roll keeps its initial value.
+    fit's prior stays centred on ``initial`` (:func:`calibrate_mounting`), so the roll, which the
+    ranges cannot see, keeps its initial value, unless ``roll="beam_pattern"`` (default) and the
+    vehicle rolled enough for :func:`roll_from_beam_pattern` (per survey, combined by inverse
+    variance, at the start of the last round, with the lever arm, pitch and yaw of the round
+    before): then the roll's prior is that estimate with its 1-sigma (reported under
+    ``roll_from_beam_pattern``; ``observable["roll"]`` when that sigma is below
+    ``observable_ratio`` x 10 deg).
 
     Targets are spheres of ``radius_m`` (calibration spheres; 0: point reflectors) whose centre
     stands ``height_m`` (default ``radius_m``) above the seabed.  ``progress`` (optional) is
@@ -546,7 +553,28 @@ def calibrate_surveys(
     prior = dict(calibrate_kw)
     current = initial
     say = progress or (lambda msg: None)
+    roll_info = None
+    if roll not in ("beam_pattern", "keep"):
+        raise ValueError(f"roll: 'beam_pattern' or 'keep', got {roll!r}")
     for rnd in range(rounds):
+        if roll == "beam_pattern" and rnd == rounds - 1:
+            # with the lever arm, pitch and yaw of the previous round (the depressions depend on them)
+            est = [roll_from_beam_pattern(pg, po, current, seabed, bt) for (pg, po), bt in zip(surveys, bottoms)]
+            good = [e for e in est if e["observable"] and np.isfinite(e["sigma"]) and e["sigma"] > 0]
+            roll_info = {"per_survey": est, "observable": bool(good)}
+            if good:
+                w = np.array([1.0 / e["sigma"] ** 2 for e in good])
+                r_hat = float(np.sum(w * np.array([e["roll"] for e in good])) / w.sum())
+                r_sig = float(1.0 / np.sqrt(w.sum()))
+                roll_info.update(roll=r_hat, sigma=r_sig)
+                ps = list(prior.get("prior_sigma", (1.0, 1.0, 1.0, np.radians(10.0), np.radians(10.0), np.radians(10.0))))
+                ps[3] = min(ps[3], r_sig)
+                prior["prior_sigma"] = tuple(ps)
+                rpy = np.asarray(initial.rpy_rad, np.float64).copy()
+                rpy[0] = r_hat
+                initial = SonarMounting(np.asarray(initial.lever_arm_frd, np.float64), rpy)
+                current = SonarMounting(np.asarray(current.lever_arm_frd, np.float64), np.r_[r_hat, np.asarray(current.rpy_rad)[1:]])
+                say(f"roll from the beam pattern: {np.degrees(r_hat):.3f} deg (1-sigma {np.degrees(r_sig):.3f})")
         per_survey, landmark_pos = [], []
         for sw, (pings, poses) in zip(swaths, surveys):
             layers = maps_mod.build_local_maps(sw, poses, current, maps_mod.MapConfig(resolution_m=resolution_m, window_pings=window_pings))
@@ -602,6 +630,10 @@ def calibrate_surveys(
     out["landmarks_per_survey"] = per_survey
     out["target_mean_sq_residual"] = [float(m) for m in msr]
     out["rounds"] = int(rounds)
+    out["roll_from_beam_pattern"] = roll_info
+    if roll_info is not None and roll_info["observable"]:
+        ratio = calibrate_kw.get("observable_ratio", 0.1)
+        out["observable"] = {**out["observable"], "roll": bool(roll_info["sigma"] < ratio * np.radians(10.0))}
     return out
 
 
@@ -617,3 +649,155 @@ def _target_residuals(poses, obs, seabed, out) -> np.ndarray:
     w = (np.asarray(obs.slant_range_m) - np.asarray(rp)) / np.broadcast_to(np.asarray(obs.sigma_m, np.float64), obs.ping.shape)
     w = np.minimum(w * w, 25.0)  # outliers the fit rejected count as 5 sigma, not more
     return np.array([np.mean(w[obs.target == t]) for t in range(T)])
+
+
+# ------------------------------------------------------------ roll from the beam pattern
+
+
+def roll_from_beam_pattern(
+    pings,
+    poses: PingPoses,
+    mounting: SonarMounting = SonarMounting(),
+    seabed: Union[None, float, Bathymetry] = None,
+    first_return_m: Optional[np.ndarray] = None,
+    *,
+    degree: int = 4,
+    depression_deg: tuple = (10.0, 80.0),
+    n_bins: int = 48,
+    blocks: int = 16,
+    min_vehicle_roll_std_deg: float = 0.3,
+) -> dict:
+    """The mounting roll from the port / starboard intensities (the range residuals cannot see
+    it: module notes).
+
+    Each ping's channels are averaged in ``n_bins`` slant-range bins (the same ranges on both
+    sides, so range loss and TVG cancel in their ratio). Every bin is georeferenced on ``seabed``
+    (a :class:`~jaxslam.sonar.geometry.Bathymetry`, a flat NED depth, or None: flat at the
+    first-return altitude under each ping) with the mounting's lever arm, pitch and yaw and *zero*
+    roll, giving its sonar-frame depressions ``a_s``, ``a_p`` (they include the vehicle's roll) and
+    Lambert incidences ``psi_s``, ``psi_p`` on the seabed. With the mounting roll ``rho`` turning
+    the fan's ``y`` axis down, the beam sees the starboard return at ``a_s - rho`` and the port one
+    at ``a_p + rho``, so
+
+        y = log I_stbd - log I_port = b0 + L(a_s - rho) - L(a_p + rho)
+            + log cos^2 psi_s - log cos^2 psi_p + (reflectivity ratio),
+
+    ``L = log B`` the beam pattern (unknown: a polynomial of ``degree``, no datasheet needed) and
+    ``b0`` a gain mismatch. The vehicle's roll motion and the relief make ``a_s != a_p``, which is
+    what separates ``L`` from ``rho``. Fitted by variable projection (linear least squares in
+    ``b0`` and ``L``'s coefficients for each ``rho``, bounded 1-D minimisation over ``rho``) with a
+    3-MAD trim of outliers (targets, shadows). 1-sigma: jackknife over ``blocks`` blocks of
+    consecutive pings (texture and speckle are correlated along track; per-sample least-squares
+    errors would be far too small).
+
+    Assumptions: both channels have the same beam pattern up to a gain; the seabed's
+    reflectivity has no preferred side on average. Without roll motion (``std(phi) <
+    min_vehicle_roll_std_deg``, ``phi`` the sonar ``y`` axis below horizontal with zero mounting
+    roll) ``a_s`` and ``a_p`` differ only through the relief (over a flat seabed they are equal)
+    and ``rho`` is barely or not at all separable from ``L``: ``observable`` is then False and
+    ``roll`` NaN.
+
+    Returns ``{"roll": rad, "sigma": rad, "observable": bool, "vehicle_roll_std": rad, "n_bins":
+    bins used, "rms": residual}``."""
+    from scipy.optimize import minimize_scalar
+
+    P = np.asarray(poses.p_ned, np.float64)
+    R = np.asarray(poses.R_ned_frd, np.float64)
+    if first_return_m is None:
+        from jaxslam.sonar.swath import track_bottom
+
+        first_return_m = track_bottom(pings).first_return_m
+    fr = np.asarray(first_return_m, np.float64)
+    rpy0 = np.array([0.0, mounting.rpy_rad[1], mounting.rpy_rad[2]], np.float64)
+    p_s, R_ns = (np.asarray(a) for a in geometry.transducer_poses(P, R, (jnp.asarray(mounting.lever_arm_frd, jnp.float64), jnp.asarray(rpy0))))
+    phi = np.arcsin(np.clip(R_ns[:, 2, 1], -1.0, 1.0))  # (P,) sonar y axis below horizontal
+    out = {"vehicle_roll_std": float(np.std(phi))}
+    Pn, S = pings.port.shape
+    rmax = np.asarray(pings.slant_range_m, np.float64)
+    fr_max = np.nanmax(fr, axis=1)
+    # slant-range bins from just beyond the later first return to the maximum range
+    f = (np.arange(n_bins) + 0.5) / n_bins
+    r0 = np.where(np.isfinite(fr_max), 1.05 * fr_max, rmax)
+    rb = r0[:, None] + f[None, :] * (rmax - r0)[:, None]  # (P, n_bins) bin centres
+    half = 0.5 * (rmax - r0) / n_bins
+    j = np.arange(S)[None, None, :]
+    rs = (j + 0.5) * (rmax / S)[:, None, None]
+    inb = np.abs(rs - rb[:, :, None]) <= half[:, None, None]  # (P, n_bins, S)
+    cnt = inb.sum(axis=2)
+    Is = np.einsum("pbs,ps->pb", inb, np.asarray(pings.starboard, np.float64)) / np.maximum(cnt, 1)
+    Ip = np.einsum("pbs,ps->pb", inb, np.asarray(pings.port, np.float64)) / np.maximum(cnt, 1)
+    if seabed is None:
+        seabed = Bathymetry(np.zeros((2, 2)), np.zeros(2), np.ones(2))  # placeholder, replaced below
+        depth = p_s[:, 2] + np.nanmean(fr, axis=1)
+        flat = True
+    else:
+        flat = not isinstance(seabed, Bathymetry)
+        depth = np.full(Pn, float(seabed)) if flat else None
+    geo = {}
+    for name, sg in (("starboard", 1.0), ("port", -1.0)):
+        if flat:
+            a, _ = jax.vmap(jax.vmap(geometry.flat_depression, in_axes=(0, None, None, None, None)), in_axes=(0, 0, 0, None, 0))(
+                jnp.asarray(rb), jnp.asarray(p_s), jnp.asarray(R_ns), sg, jnp.asarray(depth))
+            a = np.asarray(a)
+            # flat seabed: the incidence is the NED depression of the ray
+            ray = np.asarray(jax.vmap(jax.vmap(geometry.beam_vector, in_axes=(None, None, 0)), in_axes=(0, None, 0))(jnp.asarray(R_ns), sg, jnp.asarray(a)))
+            cos_psi = np.abs(ray[..., 2])
+        else:
+            ret = geometry.returns_vmapped(jnp.asarray(p_s), jnp.asarray(R_ns), jnp.asarray(rb), sg, Bathymetry(*(jnp.asarray(x, jnp.float64) for x in seabed)))
+            a = np.where(np.asarray(ret.valid), np.asarray(ret.depression_rad), np.nan)
+            pts = np.asarray(ret.points_ned)
+            ray = pts - p_s[:, None, :]
+            ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+            _, grad, _ = jax.vmap(jax.vmap(geometry._bilinear_grad, in_axes=(None, 0)), in_axes=(None, 0))(
+                Bathymetry(*(jnp.asarray(x, jnp.float64) for x in seabed)), jnp.asarray(pts[..., :2]))
+            # Lambert's law on the seabed's profile in the beam plane (its across-track slope;
+            # the along-track slope tilts the surface out of the fan and is left out, the usual
+            # 2-D approximation, as in jaxslam.sonar.sim)
+            dh = R_ns[:, :2, 1] / np.linalg.norm(R_ns[:, :2, 1], axis=1, keepdims=True)  # (P, 2)
+            grad = np.einsum("pbk,pk->pb", np.asarray(grad), dh)[..., None] * dh[:, None, :]
+            nrm = np.concatenate([-grad, np.ones(grad.shape[:-1] + (1,))], axis=-1)
+            nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+            cos_psi = np.abs(np.einsum("pbk,pbk->pb", nrm, ray))
+        geo[name] = (a, cos_psi)
+    (a_s, c_s), (a_p, c_p) = geo["starboard"], geo["port"]
+    lo, hi = np.radians(depression_deg[0]), np.radians(depression_deg[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        y = np.log(Is) - np.log(Ip) - 2.0 * (np.log(c_s) - np.log(c_p))
+    ok = (cnt >= 2) & np.isfinite(y) & np.isfinite(a_s) & np.isfinite(a_p) & (np.minimum(a_s, a_p) >= lo) & (np.maximum(a_s, a_p) <= hi)
+    yb, asb, apb = y[ok], a_s[ok], a_p[ok]
+    ping_b = np.nonzero(ok)[0]
+    out["n_bins"] = int(ok.sum())
+    if np.std(phi) < np.radians(min_vehicle_roll_std_deg) or yb.size < 10 * (degree + 2):
+        return {**out, "roll": float("nan"), "sigma": float("nan"), "observable": False, "rms": float("nan")}
+    mid, sc = 0.5 * (lo + hi), 0.5 * (hi - lo)
+
+    def design(rho, sel):
+        us, up = (asb[sel] - rho - mid) / sc, (apb[sel] + rho - mid) / sc
+        cols = [us**k - up**k for k in range(1, degree + 1)]
+        return np.stack([np.ones(sel.sum())] + cols, axis=1)
+
+    def fit(rho, sel):
+        A = design(rho, sel)
+        coef, *_ = np.linalg.lstsq(A, yb[sel], rcond=None)
+        res = yb[sel] - A @ coef
+        return float(res @ res), res
+
+    def solve(sel):
+        bound = np.radians(15.0)
+        m = minimize_scalar(lambda q: fit(q, sel)[0], bounds=(-bound, bound), method="bounded", options={"xatol": 1e-7})
+        return float(m.x)
+
+    every = np.ones(yb.size, bool)
+    sel = every
+    rho = solve(sel)
+    for _ in range(2):  # trim outliers (targets, shadows) and refit
+        _, res_all = fit(rho, every)
+        mad = 1.4826 * np.median(np.abs(res_all - np.median(res_all)))
+        sel = np.abs(res_all) < 3.0 * mad
+        rho = solve(sel)
+    blk = np.minimum((ping_b * blocks) // max(Pn, 1), blocks - 1)
+    jk = np.array([solve(sel & (blk != k)) for k in range(blocks) if np.any(sel & (blk == k))])
+    nb = jk.size
+    sigma = float(np.sqrt((nb - 1) / nb * np.sum((jk - jk.mean()) ** 2))) if nb > 1 else float("nan")
+    _, res = fit(rho, sel)
+    return {**out, "roll": rho, "sigma": sigma, "observable": True, "rms": float(np.sqrt(np.mean(res**2)))}
