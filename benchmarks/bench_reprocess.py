@@ -13,8 +13,8 @@ What is measured
   report.html) in this process, twice: the first call compiles (compile time = first - second,
   and the XLA compilations counted with ``_common.CompileCounter``), the second is the warm run
   time, split into read / filter / smoother / write stages. The smoother runs in the mode of
-  ``smoother.mode`` (``--smoother batch|fixed_lag``; default fixed_lag for the hour, the bounded
-  memory mode meant for long missions, batch at smoke size). The UKF-M is run on the same file in
+  ``smoother.mode`` (``--smoother batch|fixed_lag``; default batch, the configuration default;
+  fixed_lag is the bounded-memory mode for long missions). The UKF-M is run on the same file in
   the same run as the peer and the ratio printed.
 * **Batch**: N copies of one simulated mission (different file names) through
   ``jaxslam.batch.run_batch``, each batch in a fresh driver process: first with 1 worker and an
@@ -139,10 +139,10 @@ def main(argv=None) -> int:
     ap.add_argument("--smoke", action="store_true", help="small sizes (CI)")
     ap.add_argument("--keep", metavar="DIR", help="work in DIR and keep it")
     ap.add_argument("--smoother", choices=("batch", "fixed_lag"), default=None,
-                    help="smoother.mode of the end-to-end run (default: batch at smoke size, fixed_lag for the hour)")
+                    help="smoother.mode of the end-to-end run (default: batch, the configuration default)")
     ap.add_argument("--no-batch", action="store_true", help="only the end-to-end mission")
     args = ap.parse_args(argv)
-    smoother = args.smoother or ("batch" if args.smoke else "fixed_lag")
+    smoother = args.smoother or "batch"
     mission_s, batch_n, batch_s = (30.0, 4, 20.0) if args.smoke else (3600.0, 8, 300.0)
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_reprocess_"))
     work.mkdir(parents=True, exist_ok=True)
