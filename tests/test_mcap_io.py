@@ -299,3 +299,59 @@ def test_real_husky_log(shared_data, monkeypatch):
     assert slow.counts == log.counts
     # the rosbag2 folder itself is accepted
     assert read_mission(folder, {"imu": "/imu/data", "gnss_primary": "/fix"}).imu.n == 11865
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_chunk_walk_matches_the_library(tmp_path, compression):
+    """The reader's own chunk walk (messages cut out with one struct call, message indexes
+    skipped) yields exactly what mcap's StreamReader yields, for every chunk compression, and a
+    flipped byte inside a chunk is caught by its CRC."""
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import CRCValidationError, StreamReader
+    from mcap.writer import CompressionType, Writer
+
+    from jaxslam.io import mcap_reader as mr
+
+    path = tmp_path / "x.mcap"
+    rng = np.random.default_rng(0)
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=2000, compression=getattr(CompressionType, compression.upper()), enable_crcs=True)
+        w.start(profile="ros2", library="test")
+        s = w.register_schema("pkg/msg/A", "ros2msg", b"float64 x")
+        c1 = w.register_channel("/a", "cdr", s)
+        c2 = w.register_channel("/b", "cdr", s)
+        for k in range(500):
+            w.add_message(c1 if k % 3 else c2, log_time=k, data=rng.bytes(int(rng.integers(0, 60))), publish_time=k, sequence=k)
+        w.finish()
+
+    def ours():
+        with open(path, "rb") as f:
+            for rec in mr._LinearReader(f, validate_crcs=True, emit_chunks=True).records:
+                if isinstance(rec, mr.Chunk):
+                    yield from mr._chunk_records(rec)
+                elif isinstance(rec, Message):
+                    yield (rec.channel_id, rec.data)
+                elif isinstance(rec, (Channel, Schema)):
+                    yield rec
+
+    def theirs():
+        with open(path, "rb") as f:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                if isinstance(rec, Message):
+                    yield (rec.channel_id, rec.data)
+                elif isinstance(rec, (Channel, Schema)):
+                    yield rec
+
+    a, b = list(ours()), list(theirs())
+    assert sum(type(r) is tuple for r in a) == 500
+    assert a == b
+    if compression == "none":  # flip one payload byte of a chunk: its CRC must catch it
+        raw = bytearray(path.read_bytes())
+        first = a[[type(r) is tuple for r in a].index(True)]
+        assert len(first[1]) > 4
+        i = raw.find(first[1])
+        assert i > 0
+        raw[i] ^= 0xFF
+        path.write_bytes(bytes(raw))
+        with pytest.raises(CRCValidationError):
+            list(ours())
