@@ -65,11 +65,9 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Optional
 
 import numpy as np
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimitExceeded, UnsupportedCompressionError
-from mcap.opcode import Opcode
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimitExceeded
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_ros2.decoder import DecoderFactory
@@ -500,79 +498,6 @@ def _topics_present(channels: Mapping[int, Channel], schemas: Mapping[int, Schem
     return "topics present: " + ", ".join(f"{t} ({s})" for t, s in sorted(seen.items()))
 
 
-class _LinearReader(StreamReader):
-    """``mcap.StreamReader`` that skips message-index records (the linear pass needs none; the
-    library parses every entry of them in Python, a fifth of a long log's read time). Their bytes
-    are still read through the stream, so the data-section CRC is checked as before.
-    (Overrides the private ``_read_record`` of mcap 1.6, the version pinned in pyproject.toml.)"""
-
-    def _read_record(self, opcode: int, length: int):
-        if opcode == Opcode.MESSAGE_INDEX:
-            self._stream.read(length)
-            return None
-        return super()._read_record(opcode, length)
-
-
-_REC_HEAD = struct.Struct("<BQ")
-_MSG_HEAD_SIZE = 22  # channel id u16, sequence u32, log time u64, publish time u64
-
-
-def _chunk_payload(chunk: Chunk) -> bytes:
-    """The chunk's records, decompressed and CRC-checked as ``mcap.stream_reader`` does."""
-    import zlib
-
-    if chunk.compression == "zstd":
-        import zstandard
-
-        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
-    elif chunk.compression == "lz4":
-        import lz4.frame
-
-        data = lz4.frame.decompress(chunk.data)
-    elif chunk.compression == "":
-        data = chunk.data
-    else:
-        raise UnsupportedCompressionError(chunk.compression)
-    if chunk.uncompressed_crc != 0:
-        crc = zlib.crc32(data)
-        if crc != chunk.uncompressed_crc:
-            raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
-    return data
-
-
-def _chunk_records(chunk: Chunk):
-    """The records of a chunk as ``mcap.stream_reader.breakup_chunk`` yields them, but messages
-    as ``(channel_id, data)`` pairs cut out with one ``struct`` call each (the library reads
-    every field through a Python stream object: most of a long log's read time). Channel and
-    schema records are parsed by the library; other records are skipped, as it does."""
-    data = _chunk_payload(chunk)
-    n = len(data)
-    off = 0
-    head = _REC_HEAD.unpack_from
-    while off < n:
-        if off + 9 > n:
-            raise EndOfFile()
-        opcode, length = head(data, off)
-        start = off + 9
-        end = start + length
-        if end > n:
-            raise EndOfFile()
-        if opcode == Opcode.MESSAGE:
-            if length < _MSG_HEAD_SIZE:
-                raise McapError(f"message record of {length} bytes, shorter than its header")
-            yield int.from_bytes(data[start : start + 2], "little"), data[start + _MSG_HEAD_SIZE : end]
-        elif opcode == Opcode.CHANNEL or opcode == Opcode.SCHEMA:
-            stream = ReadDataStream(_BytesIO(data[start:end]))
-            yield (Channel if opcode == Opcode.CHANNEL else Schema).read(stream)
-        off = end
-
-
-def _BytesIO(b: bytes):
-    from io import BytesIO
-
-    return BytesIO(b)
-
-
 def _linear_pass(path: Path, wanted: dict[str, str], sinks: dict[str, _Sink]):
     """Read every record once; fill ``sinks``. Returns (channels, schemas, origin_lla)."""
     schemas: dict[int, Schema] = {}
@@ -589,41 +514,27 @@ def _linear_pass(path: Path, wanted: dict[str, str], sinks: dict[str, _Sink]):
                 "file is empty" if size == 0 else f"file too short ({size} bytes) to be MCAP",
                 file=path, kind="not_mcap",
             )
-        def on_message(channel_id: int, data: bytes) -> None:
-            nonlocal current_topic, last_good
-            h = handlers.get(channel_id)
-            if h is None:
-                if channel_id not in channels:
-                    raise McapError(f"message on unknown channel id {channel_id}")
-                return
-            sink = h.sink
-            current_topic = sink.topic
-            sec, nsec, row = h.row(data)
-            if not 0 <= nsec < _NS:
-                raise InputError(
-                    f"nanoseconds {nsec} not in [0, 1e9)", file=path, topic=sink.topic,
-                    field="header.stamp.nanosec", stamp_ns=sec * _NS, kind="time",
-                )
-            stamp = sec * _NS + nsec
-            sink.push(stamp, row)
-            last_good = stamp
-            current_topic = None  # errors from here on are not this message's
-
-        def records(reader):
-            # chunks broken up here (_chunk_records), everything else from the library
-            for rec in reader.records:
-                if isinstance(rec, Chunk):
-                    yield from _chunk_records(rec)
-                else:
-                    yield rec
-
         try:
-            reader = _LinearReader(f, validate_crcs=True, record_size_limit=max(size, 1024), emit_chunks=True)
-            for rec in records(reader):
-                if type(rec) is tuple:
-                    on_message(*rec)
-                elif isinstance(rec, Message):
-                    on_message(rec.channel_id, rec.data)
+            reader = StreamReader(f, validate_crcs=True, record_size_limit=max(size, 1024))
+            for rec in reader.records:
+                if isinstance(rec, Message):
+                    h = handlers.get(rec.channel_id)
+                    if h is None:
+                        if rec.channel_id not in channels:
+                            raise McapError(f"message on unknown channel id {rec.channel_id}")
+                        continue
+                    sink = h.sink
+                    current_topic = sink.topic
+                    sec, nsec, row = h.row(rec.data)
+                    if not 0 <= nsec < _NS:
+                        raise InputError(
+                            f"nanoseconds {nsec} not in [0, 1e9)", file=path, topic=sink.topic,
+                            field="header.stamp.nanosec", stamp_ns=sec * _NS, kind="time",
+                        )
+                    stamp = sec * _NS + nsec
+                    sink.push(stamp, row)
+                    last_good = stamp
+                    current_topic = None  # errors from here on are not this message's
                 elif isinstance(rec, Schema):
                     schemas[rec.id] = rec
                 elif isinstance(rec, Channel):
