@@ -115,6 +115,13 @@ class TargetObservations:
         return int(np.shape(self.radius_m)[0])
 
 
+def _seabed_jax(seabed):
+    """A :class:`Bathymetry` of float64 JAX arrays, or the flat depth as a float64 scalar."""
+    if isinstance(seabed, Bathymetry):
+        return Bathymetry(*(jnp.asarray(a, jnp.float64) for a in seabed))
+    return jnp.float64(seabed)
+
+
 def _depth(seabed, ne):
     if isinstance(seabed, Bathymetry):
         return geometry.seabed_depth(seabed, ne)[0]
@@ -234,7 +241,7 @@ def calibrate_mounting(
     if initial_targets_ne is None:
         initial_targets_ne = _initial_targets(P, R, ping, tgt, obs, lever0, rpy0, seabed, T)
     x0 = np.concatenate([prior_mean, np.asarray(initial_targets_ne, np.float64).reshape(-1)])
-    seabed_j = Bathymetry(*(jnp.asarray(a, jnp.float64) for a in seabed)) if isinstance(seabed, Bathymetry) else jnp.float64(seabed)
+    seabed_j = _seabed_jax(seabed)
     w_u = np.zeros(n_obs) if along_sigma_m is None else np.full(n_obs, 1.0 / float(along_sigma_m))
     args = (jnp.asarray(P), jnp.asarray(R), jnp.asarray(ping), jnp.asarray(tgt), jnp.asarray(obs.slant_range_m, jnp.float64),
             jnp.asarray(1.0 / sig), jnp.asarray(obs.radius_m, jnp.float64), jnp.asarray(obs.height_m, jnp.float64),
@@ -342,7 +349,7 @@ def _initial_targets(P, R, ping, tgt, obs, lever, rpy, seabed, T):
     target's shortest-range observation, range to the centre ``r + rho``."""
     r_obs = np.asarray(obs.slant_range_m, np.float64)
     k = np.array([np.nonzero(tgt == t)[0][np.argmin(r_obs[tgt == t])] for t in range(T)])
-    seabed_j = Bathymetry(*(jnp.asarray(a, jnp.float64) for a in seabed)) if isinstance(seabed, Bathymetry) else jnp.float64(seabed)
+    seabed_j = _seabed_jax(seabed)
     ne = _reproject_flat(
         jnp.asarray(P[ping[k]]), jnp.asarray(R[ping[k]]), jnp.asarray(lever), jnp.asarray(rpy),
         jnp.asarray(r_obs[k] + np.asarray(obs.radius_m, np.float64)), jnp.asarray(np.asarray(obs.side, np.float64)[k]),
@@ -381,7 +388,7 @@ _predict_grid = jax.jit(
 
 
 def _target_centres(targets_ne, height_m, seabed) -> np.ndarray:
-    seabed_j = Bathymetry(*(jnp.asarray(a, jnp.float64) for a in seabed)) if isinstance(seabed, Bathymetry) else jnp.float64(seabed)
+    seabed_j = _seabed_jax(seabed)
     ne = jnp.asarray(targets_ne, jnp.float64).reshape(-1, 2)
     depth = jax.vmap(lambda q: _depth(seabed_j, q))(ne)
     return np.asarray(jnp.concatenate([ne, (depth - jnp.asarray(height_m, jnp.float64))[:, None]], axis=1))
@@ -726,13 +733,13 @@ def roll_from_beam_pattern(
     cnt = inb.sum(axis=2)
     Is = np.einsum("pbs,ps->pb", inb, np.asarray(pings.starboard, np.float64)) / np.maximum(cnt, 1)
     Ip = np.einsum("pbs,ps->pb", inb, np.asarray(pings.port, np.float64)) / np.maximum(cnt, 1)
-    if seabed is None:
-        seabed = Bathymetry(np.zeros((2, 2)), np.zeros(2), np.ones(2))  # placeholder, replaced below
+    flat = not isinstance(seabed, Bathymetry)
+    if seabed is None:  # flat at the first-return altitude under each ping
         depth = p_s[:, 2] + np.nanmean(fr, axis=1)
-        flat = True
+    elif flat:
+        depth = np.full(Pn, float(seabed))
     else:
-        flat = not isinstance(seabed, Bathymetry)
-        depth = np.full(Pn, float(seabed)) if flat else None
+        bathy = _seabed_jax(seabed)
     geo = {}
     for name, sg in (("starboard", 1.0), ("port", -1.0)):
         if flat:
@@ -743,13 +750,13 @@ def roll_from_beam_pattern(
             ray = np.asarray(jax.vmap(jax.vmap(geometry.beam_vector, in_axes=(None, None, 0)), in_axes=(0, None, 0))(jnp.asarray(R_ns), sg, jnp.asarray(a)))
             cos_psi = np.abs(ray[..., 2])
         else:
-            ret = geometry.returns_vmapped(jnp.asarray(p_s), jnp.asarray(R_ns), jnp.asarray(rb), sg, Bathymetry(*(jnp.asarray(x, jnp.float64) for x in seabed)))
+            ret = geometry.returns_vmapped(jnp.asarray(p_s), jnp.asarray(R_ns), jnp.asarray(rb), sg, bathy)
             a = np.where(np.asarray(ret.valid), np.asarray(ret.depression_rad), np.nan)
             pts = np.asarray(ret.points_ned)
             ray = pts - p_s[:, None, :]
             ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
             _, grad, _ = jax.vmap(jax.vmap(geometry._bilinear_grad, in_axes=(None, 0)), in_axes=(None, 0))(
-                Bathymetry(*(jnp.asarray(x, jnp.float64) for x in seabed)), jnp.asarray(pts[..., :2]))
+                bathy, jnp.asarray(pts[..., :2]))
             # Lambert's law on the seabed's profile in the beam plane (its across-track slope;
             # the along-track slope tilts the surface out of the fan and is left out, the usual
             # 2-D approximation, as in jaxslam.sonar.sim)
