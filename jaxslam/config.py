@@ -139,6 +139,9 @@ class SmootherConfig:
     window_keyframes: int = 200
     step_keyframes: int = 100
     max_iterations: int = 30  # Levenberg-Marquardt iterations per solve
+    # GNSS gaps (and a tail after the last fix) longer than this (s) get keyframes about one
+    # fix interval apart, so the smoothed trajectory covers them
+    max_keyframe_gap_s: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,6 +274,8 @@ def _validate(cfg: Config) -> Config:
         )
     if sm.max_iterations < 1:
         raise ConfigError(f"smoother.max_iterations: must be >= 1, got {sm.max_iterations}")
+    if not (math.isfinite(sm.max_keyframe_gap_s) and sm.max_keyframe_gap_s > 0.0):
+        raise ConfigError(f"smoother.max_keyframe_gap_s: must be finite and > 0, got {sm.max_keyframe_gap_s}")
     if cfg.filter.type not in ("ukfm", "eskf"):
         raise ConfigError(f"filter.type: must be 'ukfm' or 'eskf', got {cfg.filter.type!r}")
     if cfg.filter.ukf_weights not in ("unscented", "symmetric"):

@@ -69,6 +69,7 @@ NON_DEFAULT = {
     "smoother.window_keyframes": 150,
     "smoother.step_keyframes": 50,
     "smoother.max_iterations": 12,
+    "smoother.max_keyframe_gap_s": 2.5,
 }
 
 
@@ -286,6 +287,7 @@ def test_unknown_key_names_key_and_file(tmp_path, text, words):
         ("smoother:\n  step_keyframes: true\n", "smoother.step_keyframes"),
         ("smoother:\n  window_keyframes: 50\n  step_keyframes: 50\n", "step_keyframes < window_keyframes"),
         ("smoother:\n  max_iterations: 0\n", "smoother.max_iterations"),
+        ("smoother:\n  max_keyframe_gap_s: 0\n", "smoother.max_keyframe_gap_s"),
         (
             "gnss:\n  mode: position_heading\n  primary:\n    lever_arm_frd: [0, 0, 0]\n"
             "  secondary:\n    lever_arm_frd: [0, 0, 0]\n",

@@ -188,7 +188,9 @@ def reprocess_mission(
     smooth: bool = True,
 ) -> dict:
     """Read, filter, smooth (``smooth=True``: the mission factor graph of
-    :mod:`jaxslam.smoother.mission`, initialised from the filter) and write one mission (the
+    :mod:`jaxslam.smoother.mission`, initialised from the filter), close loops on the side-scan
+    pings when the log has the ``cfg.sonar.topic`` (:mod:`jaxslam.sonar.mission`: landmark
+    factors in the smoother's graph; outputs under ``sonar/``) and write one mission (the
     work of ``jaxslam reprocess``); returns the summary written. Exceptions propagate
     (InputError, AlignmentError, OSError, ...).
 
@@ -217,6 +219,26 @@ def reprocess_mission(
         t0 = time.perf_counter()
         smoothed = smooth_log_configured(mission_log, cfg, sol)
         timings["smoother"] = time.perf_counter() - t0
+    sonar_outputs = None
+    from jaxslam.sonar.mission import mission_has_topic
+
+    if mission_has_topic(mission, cfg.sonar.topic):
+        if smoothed is None:
+            logging.getLogger("jaxslam.reprocess").warning(
+                "%s: side-scan topic %s not used (loop closures need the smoother; --no-smooth given)", mission, cfg.sonar.topic)
+        else:
+            from jaxslam.sonar.mission import sonar_stage, write_sonar_outputs
+
+            t0 = time.perf_counter()
+            stage = sonar_stage(mission, cfg, smoothed)
+            timings["sonar"] = time.perf_counter() - t0
+            logging.getLogger("jaxslam.reprocess").info(
+                "%s: side-scan %d pings, %d detections, %s landmarks, loop closures: %s", mission,
+                stage.summary["pings_read"], stage.summary.get("detections", 0), stage.summary.get("landmarks", 0),
+                stage.summary["loop_closures"])
+            if stage.corrected is not None:
+                smoothed = stage.corrected
+            sonar_outputs = lambda folder: write_sonar_outputs(folder, stage, cfg)  # noqa: E731
     label = os.fspath(mission) if mission_label is None else mission_label
     return write_outputs(
         out,
@@ -232,6 +254,7 @@ def reprocess_mission(
         share=share,
         title=Path(out).name if share else None,
         smoothed=smoothed,
+        sonar_outputs=sonar_outputs,
     )
 
 

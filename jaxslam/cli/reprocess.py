@@ -9,8 +9,11 @@ Batch mode (several missions, or ``--batch`` / ``--ray``): ``jaxslam reprocess A
 -o OUTDIR [--workers N] [--ray auto|ADDRESS] [--force]`` writes ``OUTDIR/<name>/`` per mission
 (every file above, the shareable ones included) and ``OUTDIR/index.{json,csv,html}``; see
 :mod:`jaxslam.batch.runner`. A failed mission is recorded and the others go on; the exit code is
-0 when all succeeded, 2 when every failure was bad input, 1 otherwise. The smoother is not part
-of reprocess yet: missions are filtered only.
+0 when all succeeded, 2 when every failure was bad input, 1 otherwise.
+
+Every mission is filtered and then smoothed (``--no-smooth``: filtered only; estimates_smoothed.npz,
+trajectory_smoothed.csv); a log with side-scan pings on ``sonar.topic`` also gets loop closures
+from them in the smoother and a ``sonar/`` folder (mosaic, landmarks; :mod:`jaxslam.sonar.mission`).
 
 ``--json``: one JSON object per line on stdout (batch: one per mission as it finishes, then a
 ``{"event": "batch", ...}`` line; single: one ``{"event": "mission", ...}`` line), no progress

@@ -115,6 +115,7 @@ def write_mission_mcap(
     imu_frame_id: str = "imu_link",
     gnss_frame_ids: Optional[Mapping[str, str]] = None,
     chunk_size: int = 1024 * 1024,
+    extra=None,
 ) -> Path:
     """Write a :class:`MissionLog` as ROS 2 ``sensor_msgs/msg/Imu`` + ``sensor_msgs/msg/NavSatFix``.
 
@@ -125,6 +126,9 @@ def write_mission_mcap(
             :data:`DEFAULT_TOPICS`; missing keys take the default). GNSS roles of ``log.gnss``
             other than primary/secondary use the key ``gnss_<role>`` (default ``/gnss/<role>/fix``);
             a key set to None leaves that antenna out.
+        extra: optional callable, called with the open ``mcap_ros2`` writer after the IMU and
+            GNSS messages, to add further streams to the same file (e.g. side-scan pings:
+            ``lambda w: jaxslam.sonar.io_mcap.write_sidescan_mcap(w, pings)``).
         origin_lla: (3,) local-frame origin stored in the metadata record
             :data:`MISSION_METADATA` (default ``log.origin_lla``; omitted when both are None).
 
@@ -213,6 +217,8 @@ def write_mission_mcap(
                     "position_covariance_type": ctype,
                 }
                 w.write_message(gnss_topics[role], s_fix, msg, log_time=stamp, publish_time=stamp)
+        if extra is not None:
+            extra(w)
     return path
 
 

@@ -517,8 +517,13 @@ def write_outputs(
     share: bool = False,
     title: Optional[str] = None,
     smoothed=None,
+    sonar_outputs=None,
 ) -> dict:
     """Write the result folder ``outdir`` atomically; returns the summary written.
+
+    sonar_outputs: optional callable ``f(folder) -> dict`` writing the side-scan products into
+    the (temporary) result folder (:func:`jaxslam.sonar.mission.write_sonar_outputs`); its dict
+    becomes ``summary["sonar"]``.
 
     smoothed: a :class:`jaxslam.smoother.mission.SmootherResult`; adds
     estimates_smoothed.npz and trajectory_smoothed.csv (same schemas, at the keyframe stamps,
@@ -563,6 +568,11 @@ def write_outputs(
                 sol.origin_lla, sol.lla,
             )
             write_track_geojson(tmp / "track.geojson", sol, None if mission is None else str(mission))
+        sonar_summary = None
+        if sonar_outputs is not None:
+            t1 = time.perf_counter()
+            sonar_summary = sonar_outputs(tmp)
+            timings["sonar_outputs"] = time.perf_counter() - t1
         timings["write"] = time.perf_counter() - t0
         seconds = None if seconds_start is None else time.perf_counter() - seconds_start
         summary = summary_dict(
@@ -585,6 +595,8 @@ def write_outputs(
                 "mode": "batch" if smoothed.windows is None else "fixed_lag",
                 "windows": smoothed.windows,
             }
+        if sonar_summary is not None:
+            summary["sonar"] = sonar_summary
         if share:
             from jaxslam.report.html import write_html_report
 

@@ -238,6 +238,36 @@ def _interp_states(sol: NavSolution, stamps: np.ndarray):
     return R, lin(sol.p_ned), lin(sol.v_ned), lin(sol.accel_bias), lin(sol.gyro_bias)
 
 
+def fill_keyframe_gaps(stamps: np.ndarray, key_ev: np.ndarray, t0_ns: int, max_gap_s: float) -> np.ndarray:
+    """Keyframe events: ``key_ev`` (events with a fix, increasing) plus events inserted in every
+    interval (from ``t0_ns`` through the last event ``stamps[-1]``) longer than ``max_gap_s``: a
+    GNSS gap, or the tail after the last fix, is cut into equal pieces about as long as the
+    median fix interval (so the padded preintegration length stays that of the fixes), at the
+    nearest events. The IMU keeps the smoother going through a gap; without keyframes there it
+    would neither report the gap nor let other factors (side-scan landmarks) act on it."""
+    stamps = np.asarray(stamps, np.int64)
+    key_ev = np.asarray(key_ev, np.int64)
+    gap = max_gap_s * 1e9
+    ends = np.concatenate([key_ev, [stamps.size - 1]])
+    t_prev = np.concatenate([[t0_ns], stamps[ends[:-1]]])
+    span = stamps[ends] - t_prev
+    long = span > gap
+    if not np.any(long):
+        return key_ev
+    piece = float(np.median(span[~long])) if np.any(~long) else gap
+    piece = min(max(piece, 1e-3 * 1e9), gap)
+    out = [key_ev]
+    for k in np.nonzero(long)[0]:  # the long intervals only (dropouts: few)
+        n = int(np.ceil(span[k] / piece))
+        want = t_prev[k] + span[k] * np.arange(1, n) / n
+        lo = ends[k - 1] + 1 if k else 0
+        j = lo + np.searchsorted(stamps[lo : ends[k]], want)
+        out.append(j[(j >= lo) & (j < ends[k])])
+    if long[-1]:  # the tail: a keyframe on the last event too
+        out.append(ends[-1:])
+    return np.unique(np.concatenate(out))
+
+
 def mission_problem(cfg: Config, prep: Prepared, filt: NavSolution, fs0: FilterState) -> MissionProblem:
     """Keyframes, interval sample ranges, factor inputs and initial values of a mission."""
     tl = prep.timeline
@@ -246,7 +276,7 @@ def mission_problem(cfg: Config, prep: Prepared, filt: NavSolution, fs0: FilterS
     has, y = flat(tl.has), flat(tl.y)
     real = st >= 0
     st, dt, gyro, acc, has, y = st[real], dt[real], gyro[real], acc[real], has[real], y[real]
-    key_ev = np.nonzero(has.any(axis=1))[0]
+    key_ev = fill_keyframe_gaps(st, np.nonzero(has.any(axis=1))[0], int(tl.t0_ns), cfg.smoother.max_keyframe_gap_s)
     key_stamp = np.concatenate([[tl.t0_ns], st[key_ev]]).astype(np.int64)
     # events of interval k: (key_ev[k-1], key_ev[k]]  (interval 0 starts at the initial state)
     bounds = np.concatenate([[-1], key_ev])

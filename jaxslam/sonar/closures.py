@@ -53,9 +53,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxslam.smoother import robust_factors as rf
-from jaxslam.smoother.graph import POSE2, FactorKind, Factors, Graph, Values, vector
+from jaxslam.smoother.graph import POSE2, FactorKind, Factors, vector
 from jaxslam.smoother.noise import Gaussian
-from jaxslam.smoother.pose_factors import between_factors
 from jaxslam.sonar import slam
 from jaxslam.sonar.types import PingPoses, SonarMounting
 
@@ -138,25 +137,22 @@ def build_sidescan_graph(
     (altitude ``altitude_kf`` (N,) of the transducer above the seabed at each keyframe, m) and
     priors ``zeta ~ N(zeta_prior)``, ``rho ~ N(rho_prior)`` (mean, sigma; m) per landmark, for
     :func:`jaxslam.sonar.slam.solve_loop_closures` (every method)."""
-    N, M = pb.truth.shape[0], pb.obs_z.shape[0]
-    lm_ids, lm_of = np.unique(pb.obs_assoc, return_inverse=True)
-    L = lm_ids.size
-    odo = between_factors(POSE2, np.arange(N - 1), np.arange(1, N), pb.odometry, Gaussian.diagonal(jnp.asarray(pb.odometry_sigma)))
-    params = np.concatenate([pb.obs_z, np.asarray(altitude_kf, np.float64)[pb.obs_keyframe, None], np.broadcast_to(lever_xy, (M, 2))], axis=1)
-    n_obs = Gaussian.diagonal(jnp.asarray(pb.obs_sigma))
-    plain = Factors.create(SIDESCAN_LANDMARK, np.stack([pb.obs_keyframe, lm_of], axis=1), jnp.asarray(params), n_obs)
-    sw_ids = np.arange(M)
-    sw = Factors.create(switchable_sidescan_kind(psi), np.stack([pb.obs_keyframe, lm_of, sw_ids], axis=1), jnp.asarray(params), n_obs)
-    prior = 1.0 if psi == "linear" else 10.0
-    sp = rf.switch_prior_factors(sw_ids, prior, switch_sigma)
-    mu = jnp.broadcast_to(jnp.array([zeta_prior[0], rho_prior[0]], jnp.float64), (L, 2))
-    shape = Factors.create(LANDMARK_SHAPE_PRIOR, np.arange(L)[:, None], mu, Gaussian.diagonal(jnp.array([zeta_prior[1], rho_prior[1]], jnp.float64)))
-    graph = Graph([odo, plain, sw, sp, shape], {POSE2: N, LANDMARK4: L, rf.SWITCH: M}, fixed={POSE2: [0]})
-    Xd = pb.dead_reckoned[pb.obs_keyframe]
-    seen = np.einsum("mab,mb->ma", Xd[:, :2, :2], pb.obs_z) + Xd[:, :2, 2]
-    l0 = np.stack([np.r_[np.median(seen[lm_of == k], axis=0), zeta_prior[0], rho_prior[0]] for k in range(L)])
-    v0 = Values.create({POSE2: pb.dead_reckoned, LANDMARK4: l0, rf.SWITCH: np.full((M, 1), prior)})
-    return slam.LoopClosureGraph(graph, v0, lm_ids, psi, LANDMARK4)
+    M = pb.obs_z.shape[0]
+    mu = np.array([zeta_prior[0], rho_prior[0]], np.float64)
+
+    def shape_priors(L):
+        return [Factors.create(LANDMARK_SHAPE_PRIOR, np.arange(L)[:, None], jnp.broadcast_to(jnp.asarray(mu), (L, 2)),
+                               Gaussian.diagonal(jnp.array([zeta_prior[1], rho_prior[1]], jnp.float64)))]
+
+    model = slam.LandmarkModel(
+        var_type=LANDMARK4,
+        plain=SIDESCAN_LANDMARK,
+        switched=switchable_sidescan_kind,
+        params=np.concatenate([pb.obs_z, np.asarray(altitude_kf, np.float64)[pb.obs_keyframe, None], np.broadcast_to(lever_xy, (M, 2))], axis=1),
+        init=lambda seen: np.concatenate([seen, np.broadcast_to(mu, (seen.shape[0], 2))], axis=1),
+        extra=shape_priors,
+    )
+    return slam.build_graph(pb, switch_sigma, psi, model)
 
 
 def dead_reckoning_covariance(
@@ -288,12 +284,18 @@ def observations_from_maps(
     sigma_floor_m: float = 0.1,
     detector=None,
     noise=None,
+    factor_noise=None,
 ) -> MapObservations:
     """Steps 2-4 of the module notes: local maps of ``pings`` at ``poses`` (the dead-reckoned
     ones, with covariance) in ``windows``, object detections, JCBB association across maps, and
     each detection as an observation from the keyframe (``kf`` (N,) ping indices, ``X_kf`` (N, 3, 3)
-    dead-reckoned SE(2) poses) nearest to its crossing ping."""
+    dead-reckoned SE(2) poses) nearest to its crossing ping.
+
+    noise: the detections' :class:`jaxslam.sonar.landmarks.DetectionNoise` for association
+    (default one); factor_noise: the one behind the observations' ``sigma`` (default: ``noise``),
+    e.g. without the layover term when the factor models the layover."""
     from jaxslam.sonar import geometry, maps, mosaic, swath
+    from jaxslam.sonar import landmarks as lmk
 
     sw, _ = swath.process_swaths(pings, resolution_m)
     layers = maps.build_local_maps(sw, poses, mounting, maps.MapConfig(resolution_m=resolution_m), windows=windows)
@@ -310,7 +312,10 @@ def observations_from_maps(
             k = int(np.argmin(np.abs(kf - i)))
             Rk, tk = X_kf[k, :2, :2], X_kf[k, :2, 2]
             z = Rk.T @ (det.p_ned[j] - tk)
-            G = Rk.T @ det.meas_cov[j] @ Rk
+            G = det.meas_cov[j]
+            if factor_noise is not None:
+                G = lmk.landmark_covariances(layers[li].map, det.pixel[j : j + 1], np.full(1, factor_noise.sigma_px), factor_noise.range_fraction, factor_noise.layover_m2)[3][0]
+            G = Rk.T @ G @ Rk
             sig = np.sqrt(np.diag(G) + sigma_floor_m**2)
             rows.append((i, k, z, sig, int(ids[j]), det.p_ned[j]))
     if not rows:

@@ -200,11 +200,17 @@ class DetectionNoise:
     sigma_px: localisation standard deviation of a detection (pixels), isotropic.
     scale_fraction: for keypoints, an extra ``scale_fraction * keypoint diameter`` (pixels).
     range_fraction: across-track standard deviation per metre of ground range (m/m); used only
-        when the map has ``track_px``."""
+        when the map has ``track_px``.
+    layover_m2: across-track standard deviation ``layover_m2 / ground range`` (m; ground range
+        floored at 1 m) for the layover of an object of unknown height: a point ``zeta`` above a
+        flat seabed seen from altitude ``h`` maps ``h zeta / g`` nearer the track, so
+        ``layover_m2 = h * sigma_zeta`` (m^2). For association across passes (the layover has
+        opposite signs on opposite passes); a factor that models the layover should not add it."""
 
     sigma_px: float = 0.5
     scale_fraction: float = 0.05
     range_fraction: float = 0.0
+    layover_m2: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,7 +278,7 @@ class Landmarks:
 
 
 def landmark_covariances(
-    local_map: LocalMap, px: np.ndarray, sigma_px: np.ndarray, range_fraction: float = 0.0
+    local_map: LocalMap, px: np.ndarray, sigma_px: np.ndarray, range_fraction: float = 0.0, layover_m2: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(p_ned (N, 2), cov (N, 2, 2), J_pose (N, 2, 3), Gamma (N, 2, 2))`` of pixel positions
     ``px`` (N, 2) with per-landmark pixel sigmas ``sigma_px`` (N,) (module docstring)."""
@@ -284,10 +290,11 @@ def landmark_covariances(
     sig = np.broadcast_to(np.asarray(sigma_px, np.float64), (n,))
     # isotropic in pixels -> isotropic in NED (R R^T = I)
     G = (res * sig)[:, None, None] ** 2 * np.eye(2)[None]
-    if range_fraction > 0.0 and local_map.track_px is not None:
+    if (range_fraction > 0.0 or layover_m2 > 0.0) and local_map.track_px is not None:
         a_ned = local_map.R @ local_map.across_track  # across-track direction in NED
-        sr = range_fraction * local_map.ground_range(px)
-        G = G + sr[:, None, None] ** 2 * np.outer(a_ned, a_ned)[None]
+        g = local_map.ground_range(px)
+        var = (range_fraction * g) ** 2 + (layover_m2 / np.maximum(g, 1.0)) ** 2
+        G = G + var[:, None, None] * np.outer(a_ned, a_ned)[None]
     C = np.einsum("nij,jk,nlk->nil", J, local_map.pose_cov, J) + G
     return p, C, J, G
 
@@ -436,7 +443,7 @@ def detect_objects(
         slen.append(length)
     pix = np.asarray(pix, np.float64).reshape(-1, 2)
     sig = np.full(pix.shape[0], noise.sigma_px)
-    p, C, J, G = landmark_covariances(local_map, pix, sig, noise.range_fraction)
+    p, C, J, G = landmark_covariances(local_map, pix, sig, noise.range_fraction, noise.layover_m2)
     return Landmarks(
         kind="object",
         pixel=pix,
@@ -527,7 +534,7 @@ def detect_keypoints(
     size = np.array([kp.size for kp in kps], np.float64)
     resp = np.array([kp.response for kp in kps], np.float64)
     sig = np.sqrt(noise.sigma_px**2 + (noise.scale_fraction * size) ** 2)
-    p, C, J, G = landmark_covariances(local_map, pix, sig, noise.range_fraction)
+    p, C, J, G = landmark_covariances(local_map, pix, sig, noise.range_fraction, noise.layover_m2)
     if desc is None:
         desc = np.zeros((0, 32 if binary else 128), np.uint8 if binary else np.float32)
     return Landmarks(

@@ -515,15 +515,28 @@ def _ned_to_lla_batch(p, origin):
     return _ned_to_lla_fn()(p, origin)
 
 
-def simulate_sidescan(scenario: SideScanScenario = SideScanScenario()) -> SideScanSim:
-    """Simulate the survey of ``scenario``; deterministic for a given ``scenario.seed``."""
+def simulate_sidescan(scenario: SideScanScenario = SideScanScenario(), trajectory=None) -> SideScanSim:
+    """Simulate the survey of ``scenario``; deterministic for a given ``scenario.seed``.
+
+    trajectory: optional ``(stamp_ns (P,) int64, p_ned (P, 3) m, R_ned_frd (P, 3, 3), line (P,))``
+    vehicle poses at the ping times to render along instead of the lawnmower of
+    ``scenario.survey`` (e.g. the true trajectory of a :mod:`jaxslam.sim` INS/GNSS mission, so
+    one mission carries IMU, GNSS and side-scan of the same motion); ``line`` labels the passes
+    (evaluation only). ``survey.origin_lla`` must then be the mission's NED origin."""
     rng = np.random.default_rng(scenario.seed)
     sonar, survey = scenario.sonar, scenario.survey
     targets = default_targets(survey) if scenario.targets is None else tuple(scenario.targets)
     seabed = make_seabed(scenario.seabed, rng)
     bases = _target_bases(targets, seabed)
     tops = bases - np.array([[0.0, 0.0, t.height_m] for t in targets]).reshape(-1, 3)
-    stamps, p, R, rpy, line = survey_poses(survey, seabed, scenario.mounting)
+    if trajectory is None:
+        stamps, p, R, rpy, line = survey_poses(survey, seabed, scenario.mounting)
+    else:
+        stamps, p, R, line = (np.asarray(a) for a in trajectory)
+        stamps, p, R, line = stamps.astype(np.int64), p.astype(np.float64), R.astype(np.float64), line.astype(np.int32)
+        if not (p.shape == (stamps.size, 3) and R.shape == (stamps.size, 3, 3) and line.shape == (stamps.size,)):
+            raise ValueError(f"trajectory shapes {stamps.shape}, {p.shape}, {R.shape}, {line.shape} do not match")
+        rpy = Rotation.from_matrix(R).as_euler("ZYX")[:, ::-1].copy()
     lever = np.asarray(scenario.mounting.lever_arm_frd, np.float64)
     R_bs = Rotation.from_euler("ZYX", np.asarray(scenario.mounting.rpy_rad, np.float64)[::-1]).as_matrix()
     p_s = p + R @ lever

@@ -40,7 +40,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Literal, Optional
+from typing import Callable, Literal, Optional
 
 import jax.numpy as jnp
 import numpy as np
@@ -61,6 +61,7 @@ __all__ = [
     "LoopClosureProblem",
     "LoopClosureGraph",
     "LoopClosureResult",
+    "LandmarkModel",
     "build_graph",
     "se2_from_ned",
     "keyframes",
@@ -349,9 +350,29 @@ class LoopClosureGraph:
     landmark_type: object = LANDMARK2  # the landmark VarType (jaxslam.sonar.closures: LANDMARK4)
 
 
-def build_graph(pb: LoopClosureProblem, switch_sigma: float = 0.3, psi: rf.PsiName = "linear") -> LoopClosureGraph:
+@dataclasses.dataclass(frozen=True)
+class LandmarkModel:
+    """How a problem's landmark observations enter the graph of :func:`build_graph`.
+
+    var_type: the landmark VarType; plain / switched(psi): the factor kinds on ``(POSE2,
+    var_type)`` and ``(POSE2, var_type, SWITCH)``; params: (M, p) per-observation params (None:
+    ``pb.obs_z``); init(seen (L, 2)): initial landmark values from the median of the
+    dead-reckoned observations; extra(L): further factor groups (e.g. priors on landmark
+    shape), appended after the switch priors."""
+
+    var_type: object = LANDMARK2
+    plain: FactorKind = LANDMARK_POSE2
+    switched: Callable[[str], FactorKind] = switchable_landmark_kind
+    params: Optional[np.ndarray] = None
+    init: Callable[[np.ndarray], np.ndarray] = lambda seen: seen  # noqa: E731
+    extra: Callable[[int], list] = lambda L: []  # noqa: E731
+
+
+def build_graph(pb: LoopClosureProblem, switch_sigma: float = 0.3, psi: rf.PsiName = "linear",
+                model: LandmarkModel = LandmarkModel()) -> LoopClosureGraph:
     """One graph for every method of `solve_loop_closures` (switch prior ``N(1, switch_sigma^2)``
-    for the linear ``psi``, ``N(10, ..)`` for the sigmoid).
+    for the linear ``psi``, ``N(10, ..)`` for the sigmoid); ``model``: the landmark type and its
+    factors (default: point landmarks, :data:`LANDMARK_POSE2`).
 
     ``switch_sigma`` defaults to 0.3, not the paper's 1: starting from dead reckoning metres off,
     correct re-observations begin at tens of sigma, and with ``xi = 1`` (``s = 1 / (1 + d^2)``
@@ -360,20 +381,20 @@ def build_graph(pb: LoopClosureProblem, switch_sigma: float = 0.3, psi: rf.PsiNa
     lm_ids, lm_of = np.unique(pb.obs_assoc, return_inverse=True)
     L = lm_ids.size
     odo = between_factors(POSE2, np.arange(N - 1), np.arange(1, N), pb.odometry, Gaussian.diagonal(jnp.asarray(pb.odometry_sigma)))
-    z = jnp.asarray(pb.obs_z)
+    prm = jnp.asarray(pb.obs_z if model.params is None else model.params)
     n_obs = Gaussian.diagonal(jnp.asarray(pb.obs_sigma))
-    plain = Factors.create(LANDMARK_POSE2, np.stack([pb.obs_keyframe, lm_of], axis=1), z, n_obs)
+    plain = Factors.create(model.plain, np.stack([pb.obs_keyframe, lm_of], axis=1), prm, n_obs)
     sw_ids = np.arange(M)
-    sw = Factors.create(switchable_landmark_kind(psi), np.stack([pb.obs_keyframe, lm_of, sw_ids], axis=1), z, n_obs)
+    sw = Factors.create(model.switched(psi), np.stack([pb.obs_keyframe, lm_of, sw_ids], axis=1), prm, n_obs)
     prior = 1.0 if psi == "linear" else 10.0
     sp = rf.switch_prior_factors(sw_ids, prior, switch_sigma)
-    graph = Graph([odo, plain, sw, sp], {POSE2: N, LANDMARK2: L, rf.SWITCH: M}, fixed={POSE2: [0]})
+    graph = Graph([odo, plain, sw, sp, *model.extra(L)], {POSE2: N, model.var_type: L, rf.SWITCH: M}, fixed={POSE2: [0]})
     # landmarks start at the median of their dead-reckoned observations (robust to a wrong one)
     Xd = pb.dead_reckoned[pb.obs_keyframe]
     seen = np.einsum("mab,mb->ma", Xd[:, :2, :2], pb.obs_z) + Xd[:, :2, 2]
-    l0 = np.stack([np.median(seen[lm_of == k], axis=0) for k in range(L)])
-    v0 = Values.create({POSE2: pb.dead_reckoned, LANDMARK2: l0, rf.SWITCH: np.full((M, 1), prior)})
-    return LoopClosureGraph(graph, v0, lm_ids, psi)
+    l0 = model.init(np.stack([np.median(seen[lm_of == k], axis=0) for k in range(L)]))
+    v0 = Values.create({POSE2: pb.dead_reckoned, model.var_type: l0, rf.SWITCH: np.full((M, 1), prior)})
+    return LoopClosureGraph(graph, v0, lm_ids, psi, model.var_type)
 
 
 def solve_loop_closures(
