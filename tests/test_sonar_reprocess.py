@@ -193,3 +193,36 @@ def test_sidescan_pose3_factor_jacobian():
     np.testing.assert_allclose(J, Jfd, rtol=1e-6, atol=1e-8)
     # the landmark's footprint and the switch act; the pose's vertical position does not
     assert np.abs(J[:, 6:8]).max() > 0.1 and np.abs(J[:, 10]).max() > 0.1
+
+
+def test_simulate_writes_sidescan_and_outage(tmp_path):
+    """``jaxslam simulate`` of the side-scan example: pings of the same motion on the configured
+    topic (5 Hz from ``start_s``), no GNSS fix inside the outage, targets midway between lines
+    in the truth file, and the pings' geometry is the vessel's (first bottom return at the
+    transducer's altitude above the seabed)."""
+    from pathlib import Path
+
+    from jaxslam.cli.main import main
+    from jaxslam.io.mcap_reader import read_mission
+    from jaxslam.sonar.io_mcap import read_sidescan_mcap
+    from jaxslam.sonar.swath import track_bottom
+
+    ex = Path(__file__).resolve().parents[1] / "examples" / "survey_sss.yaml"
+    out, truth = tmp_path / "sss.mcap", tmp_path / "truth.npz"
+    assert main(["simulate", str(ex), "-o", str(out), "--truth", str(truth), "--duration", "150", "-q"]) == 0
+    pings = read_sidescan_mcap(out, topic="/sonar/sidescan")
+    t0 = 1_700_000_000_000_000_000
+    t = (pings.stamp_ns - t0) * 1e-9
+    assert pings.n_pings == 591 and abs(t[0] - 32.0) < 0.01 and np.allclose(np.diff(t), 0.2)
+    log = read_mission(str(out), {"imu": "/imu/data", "gnss_primary": "/gnss/primary/fix", "gnss_secondary": "/gnss/secondary/fix"})
+    tf = (log.gnss["primary"].stamp_ns - t0) * 1e-9
+    assert tf.max() < 140.0 and tf.max() > 139.5 and log.gnss["primary"].n == log.gnss["secondary"].n
+    with np.load(truth) as z:
+        tb = z["sidescan_target_base_ned"]
+    # 3 gaps between the 4 lines (0, 20, 40, 60 m east), 4 targets each, within the 2 m jitter
+    assert tb.shape == (12, 3)
+    np.testing.assert_allclose(np.sort(np.unique(np.round(tb[:, 1] / 20.0 - 0.5))), [0, 1, 2])
+    assert np.all(np.abs(tb[:, 1] - (20.0 * np.floor(tb[:, 1] / 20.0) + 10.0)) <= 2.0)
+    # the bottom under a 0.5 m deep transducer on a 12 m seabed (+- relief and heave)
+    alt = track_bottom(pings).altitude_m
+    assert abs(np.median(alt) - 11.5) < 0.5

@@ -1,7 +1,8 @@
 """``jaxslam simulate SCENARIO.yaml -o MISSION.mcap [--seed N] [--duration S] [--truth TRUTH.npz]``.
 
 Runs the surface-vessel simulator (:mod:`jaxslam.sim`) and writes the mission as a ROS 2 MCAP
-(sensor_msgs/Imu, sensor_msgs/NavSatFix per antenna). Deterministic: the same scenario and seed
+(sensor_msgs/Imu, sensor_msgs/NavSatFix per antenna; with a ``sidescan`` section also side-scan
+pings of the same motion, :func:`jaxslam.sonar.sim.mission_sidescan`). Deterministic: the same scenario and seed
 give the same file. The file appears only when complete (temporary name, then rename).
 """
 
@@ -42,7 +43,8 @@ def register(subparsers) -> None:
         "--truth",
         metavar="TRUTH.npz",
         default=None,
-        help="also write the true trajectory (stamp_ns, p_ned, v_ned, q_ned_frd, biases, origin_lla)",
+        help="also write the true trajectory (stamp_ns, p_ned, v_ned, q_ned_frd, biases, origin_lla; "
+        "sidescan_target_base_ned with a sidescan section)",
     )
     p.set_defaults(func=run)
 
@@ -89,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         raise FileExistsError(17, "output would overwrite the scenario file", str(out))
 
     from jaxslam.io.mcap_writer import write_mission_mcap
-    from jaxslam.sim import ScenarioError, load_scenario, simulate_mission
+    from jaxslam.sim import ScenarioError, load_scenario, simulate
 
     scenario = load_scenario(os.fspath(scenario_path))
     if args.duration is not None:
@@ -101,13 +103,23 @@ def run(args: argparse.Namespace) -> int:
     seed = args.seed
     if seed is None:
         seed = int(getattr(scenario, "seed", 0) or 0)
-    mission_log = simulate_mission(scenario, seed)
+    result = simulate(scenario, seed)
+    mission_log = result.log
+    extra, sss = None, None
+    if scenario.sidescan is not None:  # side-scan pings of the same motion, in the same file
+        from jaxslam.sonar.io_mcap import write_sidescan_mcap
+        from jaxslam.sonar.sim import mission_sidescan
+
+        sss = mission_sidescan(result)
+        extra = lambda w: write_sidescan_mcap(w, sss.pings, topic=scenario.sidescan.topic)  # noqa: E731
 
     out.parent.mkdir(parents=True, exist_ok=True)
     if args.truth:
         truth = truth_arrays(mission_log)
+        if sss is not None:
+            truth["sidescan_target_base_ned"] = sss.truth.target_base_ned
     with atomic_path(out) as tmp:
-        write_mission_mcap(os.fspath(tmp), mission_log)
+        write_mission_mcap(os.fspath(tmp), mission_log, extra=extra)
         if args.truth:  # inside: no truth file without its mission, and vice versa
             buf = io.BytesIO()
             np.savez(buf, **truth)
@@ -119,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
         out,
         dur,
         mission_log.imu.n,
-        ", ".join(f"{r} {g.n}" for r, g in mission_log.gnss.items()),
+        ", ".join(f"{r} {g.n}" for r, g in mission_log.gnss.items())
+        + ("" if sss is None else f", side-scan {sss.pings.n_pings} pings"),
         seed,
     )
     return 0

@@ -19,7 +19,7 @@ from jaxslam.sim.mission import (
     simulate,
     simulate_mission,
 )
-from jaxslam.sim.sensors import AntennaSpec, GnssSpec, ImuSpec
+from jaxslam.sim.sensors import AntennaSpec, GnssSpec, ImuSpec, SidescanSpec
 from jaxslam.sim.vessel import ControllerGains, SurveyGeometry, VesselParams, WaveMotion
 
 __all__ = [
@@ -38,6 +38,7 @@ __all__ = [
     "ImuSpec",
     "AntennaSpec",
     "GnssSpec",
+    "SidescanSpec",
     "SurveyGeometry",
     "ControllerGains",
     "VesselParams",

@@ -34,7 +34,7 @@ from jaxslam import geodesy
 from jaxslam.lie import euler
 from jaxslam.measurements import GnssFixes, ImuSamples, MissionLog, Truth
 from jaxslam.sim import sensors, vessel
-from jaxslam.sim.sensors import AntennaSpec, GnssSpec, ImuSpec
+from jaxslam.sim.sensors import AntennaSpec, GnssSpec, ImuSpec, SidescanSpec
 from jaxslam.sim.vessel import ControllerGains, SurveyGeometry, VesselParams, WaveMotion
 
 __all__ = [
@@ -85,6 +85,7 @@ class SimScenario:
     waves: WaveMotion = WaveMotion()
     imu: ImuSpec = ImuSpec()
     gnss: GnssSpec = GnssSpec()
+    sidescan: Optional[SidescanSpec] = None  # a side-scan sonar (jaxslam.sonar.sim.mission_sidescan)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -332,6 +333,15 @@ def _validate(sc: SimScenario) -> None:
         "controller.actuator_tau_s": sc.controller.actuator_tau_s,
         "controller.lookahead_m": sc.controller.lookahead_m,
     }
+    if sc.sidescan is not None:
+        ss = sc.sidescan
+        positive.update({"sidescan.ping_rate_hz": ss.ping_rate_hz, "sidescan.max_range_m": ss.max_range_m,
+                         "sidescan.seabed_depth_m": ss.seabed_depth_m, "sidescan.target_radius_m": ss.target_radius_m,
+                         "sidescan.target_height_m": ss.target_height_m})
+        if ss.n_samples < 16 or ss.targets_per_gap < 0:
+            raise ScenarioError("sidescan: n_samples must be >= 16 and targets_per_gap >= 0")
+    if sc.gnss.outage_s is not None and not sc.gnss.outage_s[1] > sc.gnss.outage_s[0]:
+        raise ScenarioError(f"gnss.outage_s: end must be after start, got {sc.gnss.outage_s!r}")
     for k, v in positive.items():
         if not v > 0.0:
             raise ScenarioError(f"{k}: must be > 0, got {v!r}")
@@ -408,6 +418,14 @@ def _gnss_times(g: GnssSpec, dt_ns: int, n_imu: int) -> tuple[np.ndarray, np.nda
     return rel, (rel - offset_ns) * 1e-9
 
 
+def _outside_outage(g: GnssSpec, rel: np.ndarray) -> np.ndarray:
+    """(M,) bool: fixes (stamps ``rel`` ns after the start) outside ``g.outage_s``."""
+    if g.outage_s is None:
+        return np.ones(rel.shape, bool)
+    t = rel * 1e-9
+    return ~((t >= g.outage_s[0]) & (t < g.outage_s[1]))
+
+
 def _log(sc: SimScenario, seed: int, out: dict, stamps: np.ndarray, rel: np.ndarray) -> MissionLog:
     """The estimator-facing containers."""
     imu = ImuSamples(stamp_ns=stamps, gyro_frd=out["gyro"], accel_frd=out["accel"], topic=sc.imu.topic)
@@ -420,6 +438,9 @@ def _log(sc: SimScenario, seed: int, out: dict, stamps: np.ndarray, rel: np.ndar
             cov_ned=np.broadcast_to(np.diag(sig2), (rel.size, 3, 3)).copy(),
             topic=ant.topic,
         )
+    if sc.gnss.outage_s is not None:  # a dropout: the receiver reports nothing
+        keep = _outside_outage(sc.gnss, rel)
+        fixes = {r: GnssFixes(f.stamp_ns[keep], f.lla[keep], f.cov_ned[keep], f.topic) for r, f in fixes.items()}
     counts = {imu.topic: {"read": imu.n}} | {f.topic: {"read": f.n} for f in fixes.values()}
     truth = Truth(
         stamp_ns=stamps, p_ned=out["p_ned"], v_ned=out["v_ned"], R_ned_frd=out["R_ned_frd"],
@@ -458,6 +479,7 @@ def simulate(scenario: SimScenario, seed: Optional[int] = None) -> SimResult:
 
     stamps = np.int64(sc.start_time_ns) + np.int64(dt_ns) * np.arange(1, n_imu + 1, dtype=np.int64)
     roles = list(_antennas(sc.gnss))
+    keep = _outside_outage(sc.gnss, rel)
     return SimResult(
         log=_log(sc, seed, out, stamps, rel), scenario=sc, seed=seed,
         t_s=dt * np.arange(1, n_imu + 1),
@@ -467,8 +489,8 @@ def simulate(scenario: SimScenario, seed: Optional[int] = None) -> SimResult:
         gyro_mean_frd=out["gyro_mean"], accel_mean_frd=out["accel_mean"],
         nu=out["nodes"][:, -1, 3:6], tau=out["nodes"][:, -1, 6:9], segment=out["segment"],
         waypoints_ne=wps,
-        gnss_true_time_s={r: t_true.copy() for r in roles},
-        gnss_true_ned={r: out[f"gnss{i}_true_ned"] for i, r in enumerate(roles)},
+        gnss_true_time_s={r: t_true[keep].copy() for r in roles},
+        gnss_true_ned={r: out[f"gnss{i}_true_ned"][keep] for i, r in enumerate(roles)},
         earth_rate_ned=np.asarray(model.w_ie),
     )
 

@@ -100,6 +100,34 @@ class GnssSpec:
     )
     time_offset_s: float = 0.0
     stamp_phase_s: float = 0.0
+    # no fixes from outage_s[0] to outage_s[1] (s after the start; the end may lie past the
+    # mission's end): a GNSS dropout, e.g. a dive
+    outage_s: Optional[tuple[float, float]] = None
+
+
+@dataclasses.dataclass(frozen=True)
+class SidescanSpec:
+    """A side-scan sonar on the simulated vessel (:func:`jaxslam.sonar.sim.mission_sidescan`):
+    pings at ``ping_rate_hz`` from ``start_s`` (s after the start; default: when the survey
+    begins) rendered along the true trajectory over a seabed ``seabed_depth_m`` deep (smooth
+    relief of ``relief_std_m``, textured), with ``targets_per_gap`` cylinders (radius, height)
+    midway between each pair of neighbouring survey lines; transducers at ``lever_arm_frd`` (m)
+    rotated by ``mounting_rpy_deg`` (ZYX, deg) in body FRD. Written on ``topic``
+    (``jaxslam_msgs/msg/SideScanPing``, :mod:`jaxslam.sonar.io_mcap`)."""
+
+    ping_rate_hz: float = 5.0
+    start_s: Optional[float] = None
+    topic: str = "/sonar/sidescan"
+    n_samples: int = 512
+    max_range_m: float = 30.0
+    lever_arm_frd: tuple[float, float, float] = (0.3, 0.0, 0.5)
+    mounting_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    seabed_depth_m: float = 12.0
+    relief_std_m: float = 0.3
+    targets_per_gap: int = 4
+    target_radius_m: float = 0.5
+    target_height_m: float = 1.0
+    seed: int = 1
 
 
 # --------------------------------------------------------------------------------------------

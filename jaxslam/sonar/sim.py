@@ -599,3 +599,53 @@ def simulate_sidescan(scenario: SideScanScenario = SideScanScenario(), trajector
         echo_free=echo,
     )
     return SideScanSim(pings, truth)
+
+
+def gap_targets(waypoints_ne: np.ndarray, per_gap: int, radius_m: float = 0.5, height_m: float = 1.0, jitter_m: float = 2.0,
+                rng: Optional[np.random.Generator] = None) -> tuple:
+    """``per_gap`` standing cylinders midway between each pair of neighbouring lines of a
+    lawnmower (``waypoints_ne`` (K, 2) of :func:`jaxslam.sim.vessel.lawnmower_waypoints`: legs
+    ``wp[2i] -> wp[2i+1]``), evenly along the line (20-80 % of its length), each moved by up to
+    ``jitter_m`` along and across (``rng``; none without)."""
+    wp = np.asarray(waypoints_ne, np.float64)
+    out = []
+    for i in range(wp.shape[0] // 2 - 1):
+        a, b, c, d = wp[2 * i], wp[2 * i + 1], wp[2 * i + 2], wp[2 * i + 3]
+        for f in np.linspace(0.2, 0.8, per_gap) if per_gap > 1 else [0.5] * per_gap:
+            p = 0.5 * ((a + f * (b - a)) + (d + f * (c - d)))  # the next leg runs the other way
+            if rng is not None:
+                p = p + rng.uniform(-jitter_m, jitter_m, 2)
+            out.append(Target("cylinder", float(p[0]), float(p[1]), (float(radius_m), float(height_m))))
+    return tuple(out)
+
+
+def mission_sidescan(result, spec=None) -> SideScanSim:
+    """Side-scan pings of a simulated INS/GNSS mission (``result``: a
+    :class:`jaxslam.sim.SimResult`; ``spec``: a :class:`jaxslam.sim.SidescanSpec`, default the
+    scenario's ``sidescan``): rendered along the true poses at the IMU stamps nearest to each
+    ping time, over a seabed covering the survey plus the sonar's range, targets between the
+    lines (:func:`gap_targets`); ``line`` of the truth is the vessel's guidance segment."""
+    sc = result.scenario
+    spec = sc.sidescan if spec is None else spec
+    if spec is None:
+        raise ValueError("the scenario has no sidescan section")
+    stamps = np.asarray(result.log.imu.stamp_ns, np.int64)
+    t0 = sc.static_s + 2.0 if spec.start_s is None else float(spec.start_s)
+    first = int(sc.start_time_ns) + int(round(t0 * 1e9))
+    want = np.arange(first, stamps[-1] + 1, int(round(1e9 / spec.ping_rate_hz)), dtype=np.int64)  # exact ns
+    i = np.unique(np.clip(np.searchsorted(stamps, want), 0, stamps.size - 1))
+    wp = np.asarray(result.waypoints_ne)
+    pad = spec.max_range_m + 15.0
+    lo, hi = np.minimum(wp.min(0), result.p_ned[:, :2].min(0)) - pad, np.maximum(wp.max(0), result.p_ned[:, :2].max(0)) + pad
+    rng = np.random.default_rng(spec.seed)
+    targets = gap_targets(wp, spec.targets_per_gap, spec.target_radius_m, spec.target_height_m, rng=rng)
+    scen = SideScanScenario(
+        seabed=SeabedSpec(extent_n=(float(lo[0]), float(hi[0])), extent_e=(float(lo[1]), float(hi[1])), base_depth_m=spec.seabed_depth_m,
+                          relief_std_m=spec.relief_std_m, reflectivity_resolution_m=0.5),
+        survey=dataclasses.replace(SurveySpec(), origin_lla=tuple(sc.origin_lla), t0_ns=int(sc.start_time_ns)),
+        sonar=SonarSpec(n_samples=int(spec.n_samples), max_range_m=float(spec.max_range_m)),
+        mounting=SonarMounting(np.asarray(spec.lever_arm_frd, np.float64), np.radians(np.asarray(spec.mounting_rpy_deg, np.float64))),
+        targets=targets,
+        seed=int(spec.seed),
+    )
+    return simulate_sidescan(scen, trajectory=(stamps[i], result.p_ned[i], result.R_ned_frd[i], result.segment[i]))
