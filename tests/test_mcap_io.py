@@ -173,15 +173,17 @@ def test_write_is_atomic(tmp_path, monkeypatch):
     path.write_bytes(b"previous content")
     log = _synthetic_log(seed=3)
     calls = {"n": 0}
-    real = mcap_writer.Ros2Writer.write_message
+    from mcap.writer import Writer as McapWriter
 
-    def failing(self, *args, **kwargs):
+    real = McapWriter.add_message
+
+    def failing(self, *args, **kwargs):  # every message goes through the mcap writer
         calls["n"] += 1
         if calls["n"] > 50:
             raise RuntimeError("disk full (simulated)")
         return real(self, *args, **kwargs)
 
-    monkeypatch.setattr(mcap_writer.Ros2Writer, "write_message", failing)
+    monkeypatch.setattr(McapWriter, "add_message", failing)
     with pytest.raises(RuntimeError, match="simulated"):
         write_mission_mcap(path, log)
     assert path.read_bytes() == b"previous content"
@@ -299,3 +301,37 @@ def test_real_husky_log(shared_data, monkeypatch):
     assert slow.counts == log.counts
     # the rosbag2 folder itself is accepted
     assert read_mission(folder, {"imu": "/imu/data", "gnss_primary": "/fix"}).imu.n == 11865
+
+
+@pytest.mark.parametrize("frame_id", ["", "m", "map", "base", "imu_link", "gnss_primary_antenna"])
+def test_vectorised_cdr_equals_mcap_ros2(frame_id):
+    """jaxslam.io.cdr rows equal mcap-ros2-support's encoder byte for byte, for every string
+    length modulo the alignments (Imu, NavSatFix: int8 + uint16 + doubles + uint8, Odometry with
+    two strings), on several messages, not only the first one the writers check."""
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    from jaxslam.io import cdr, ros_msgs
+
+    rng = np.random.default_rng(len(frame_id))
+    n = 4
+    st = T0 + rng.integers(0, 10**12, n)
+    enc = {k: serialize_dynamic(k, ros_msgs.MSGDEFS[k])[k] for k in (ros_msgs.IMU, ros_msgs.NAVSATFIX, ros_msgs.ODOMETRY)}
+    v = rng.normal(size=(n, 60))
+    hdr = lambda i: {"stamp": {"sec": int(st[i] // 10**9), "nanosec": int(st[i] % 10**9)}, "frame_id": frame_id}  # noqa: E731
+    xyz = lambda a: dict(zip("xyz", map(float, a)))  # noqa: E731
+    imu = cdr.encode_rows(cdr.header_fields(st, frame_id) + [("f8", v[:, :4]), ("f8", v[:, 4:13]), ("f8", v[:, 13:16]), ("f8", v[:, 16:25]), ("f8", v[:, 25:28]), ("f8", v[:, 28:37])], n)
+    ctype = rng.integers(0, 4, n)
+    fix = cdr.encode_rows(cdr.header_fields(st, frame_id) + [("i1", np.full(n, -1)), ("u2", np.full(n, 2)), ("f8", v[:, :3]), ("f8", v[:, 3:12]), ("u1", ctype)], n)
+    odo = cdr.encode_rows(cdr.header_fields(st, frame_id) + [("string", frame_id[::-1] + "x"), ("f8", v[:, :3]), ("f8", v[:, 3:7]), ("f8", v[:, 7:43]), ("f8", v[:, 43:46]), ("f8", v[:, 46:49]), ("f8", np.concatenate([v[:, 49:60]] * 4, 1)[:, :36])], n)
+    for i in range(n):
+        assert imu[i].tobytes() == bytes(enc[ros_msgs.IMU]({
+            "header": hdr(i), "orientation": dict(zip("xyzw", map(float, v[i, :4]))), "orientation_covariance": list(v[i, 4:13]),
+            "angular_velocity": xyz(v[i, 13:16]), "angular_velocity_covariance": list(v[i, 16:25]),
+            "linear_acceleration": xyz(v[i, 25:28]), "linear_acceleration_covariance": list(v[i, 28:37])}))
+        assert fix[i].tobytes() == bytes(enc[ros_msgs.NAVSATFIX]({
+            "header": hdr(i), "status": {"status": -1, "service": 2}, "latitude": float(v[i, 0]), "longitude": float(v[i, 1]),
+            "altitude": float(v[i, 2]), "position_covariance": list(v[i, 3:12]), "position_covariance_type": int(ctype[i])}))
+        assert odo[i].tobytes() == bytes(enc[ros_msgs.ODOMETRY]({
+            "header": hdr(i), "child_frame_id": frame_id[::-1] + "x",
+            "pose": {"pose": {"position": xyz(v[i, :3]), "orientation": dict(zip("xyzw", map(float, v[i, 3:7])))}, "covariance": list(v[i, 7:43])},
+            "twist": {"twist": {"linear": xyz(v[i, 43:46]), "angular": xyz(v[i, 46:49])}, "covariance": list(np.concatenate([v[i, 49:60]] * 4)[:36])}}))

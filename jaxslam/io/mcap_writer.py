@@ -17,7 +17,7 @@ import contextlib
 import json
 import os
 from pathlib import Path
-from typing import Iterator, Mapping, Optional
+from typing import Callable, Iterator, Mapping, Optional
 
 import jax
 import numpy as np
@@ -25,7 +25,7 @@ from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from jaxslam import geodesy
-from jaxslam.io import ros_msgs
+from jaxslam.io import cdr, ros_msgs
 from jaxslam.measurements import MissionLog
 
 __all__ = [
@@ -41,7 +41,6 @@ DEFAULT_TOPICS = ros_msgs.DEFAULT_TOPICS
 MISSION_METADATA = ros_msgs.MISSION_METADATA
 
 _NS = 1_000_000_000
-_IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 
 
 @contextlib.contextmanager
@@ -104,6 +103,40 @@ def _fix_covariances(cov_ned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ros_msgs.COVARIANCE_TYPE_UNKNOWN,
     )
     return c.reshape(-1, 9), kind
+
+
+def _raw_channel(w: Ros2Writer, topic: str, schema) -> int:
+    """Channel of ``topic`` with ``schema`` on the mcap writer under ``w`` (registered once, also
+    for ``w.write_message``)."""
+    if topic not in w._channel_ids:  # mcap-ros2-support 0.6 (pinned) keeps its channels there
+        w._channel_ids[topic] = w._writer.register_channel(topic=topic, message_encoding="cdr", schema_id=schema.id)
+    return w._channel_ids[topic]
+
+
+def _reference(schema, message: dict) -> Callable[[], bytes]:
+    """mcap-ros2-support's encoding of ``message`` (for :func:`jaxslam.io.cdr.checked_rows`)."""
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    return lambda: serialize_dynamic(schema.name, schema.data.decode())[schema.name](message)
+
+
+def _navsatfix_rows(schema, stamps, frame_id: str, lla, cov9, ctype) -> np.ndarray:
+    """``sensor_msgs/NavSatFix`` (STATUS_FIX, SERVICE_GPS) rows for ``n`` fixes."""
+    n = stamps.shape[0]
+    rows = cdr.encode_rows(cdr.header_fields(stamps, frame_id) + [
+        ("i1", np.full(n, ros_msgs.STATUS_FIX)), ("u2", np.full(n, ros_msgs.SERVICE_GPS)),
+        ("f8", lla), ("f8", np.asarray(cov9).reshape(n, 9)), ("u1", np.asarray(ctype)),
+    ], n)
+    if n == 0:
+        return rows
+    ref = {
+        "header": {"stamp": _stamp(int(stamps[0])), "frame_id": frame_id},
+        "status": {"status": ros_msgs.STATUS_FIX, "service": ros_msgs.SERVICE_GPS},
+        "latitude": float(lla[0, 0]), "longitude": float(lla[0, 1]), "altitude": float(lla[0, 2]),
+        "position_covariance": [float(x) for x in np.asarray(cov9)[0].reshape(9)],
+        "position_covariance_type": int(np.asarray(ctype)[0]),
+    }
+    return cdr.checked_rows(rows, _reference(schema, ref), ros_msgs.NAVSATFIX)
 
 
 def write_mission_mcap(
@@ -185,38 +218,35 @@ def write_mission_mcap(
         if origin_lla is not None:
             meta["origin_lla"] = json.dumps([float(x) for x in np.asarray(origin_lla)])
         w.add_metadata(MISSION_METADATA, meta)
-        zeros9 = [0.0] * 9
-        no_orientation = [-1.0] + [0.0] * 8
+        n_imu = imu_stamps.shape[0]
+        has_q = np.zeros(n_imu, bool) if q is None else np.isfinite(q[:, 0])
+        q_msg = np.tile([0.0, 0.0, 0.0, 1.0], (n_imu, 1))
+        if q is not None:
+            q_msg[has_q] = q[has_q][:, [1, 2, 3, 0]]  # (w, x, y, z) -> message order x, y, z, w
+        q_cov = np.zeros((n_imu, 9))
+        q_cov[~has_q, 0] = -1.0  # "no orientation"
+        z9 = np.zeros((n_imu, 9))
+        imu_rows = cdr.encode_rows(cdr.header_fields(imu_stamps, imu_frame_id) + [
+            ("f8", q_msg), ("f8", q_cov), ("f8", gyro), ("f8", z9), ("f8", accel), ("f8", z9),
+        ], n_imu)
+        if n_imu:
+            ref = {
+                "header": {"stamp": _stamp(int(imu_stamps[0])), "frame_id": imu_frame_id},
+                "orientation": dict(zip("xyzw", map(float, q_msg[0]))),
+                "orientation_covariance": [float(x) for x in q_cov[0]],
+                "angular_velocity": _xyz(gyro[0]), "angular_velocity_covariance": [0.0] * 9,
+                "linear_acceleration": _xyz(accel[0]), "linear_acceleration_covariance": [0.0] * 9,
+            }
+            cdr.checked_rows(imu_rows, _reference(s_imu, ref), ros_msgs.IMU)
+        rows = [imu_rows] + [
+            _navsatfix_rows(s_fix, fix_stamps[r], frames[r], fix_lla[r], fix_cov[r][0], fix_cov[r][1]) for r in roles
+        ]
+        channels = [_raw_channel(w, t["imu"], s_imu)] + [_raw_channel(w, gnss_topics[r], s_fix) for r in roles]
         streams = [imu_stamps] + [fix_stamps[r] for r in roles]
+        mw = w._writer
         for k, i in _merged_order(streams):
-            if k == 0:
-                stamp = int(imu_stamps[i])
-                has_q = q is not None and np.isfinite(q[i, 0])
-                msg = {
-                    "header": {"stamp": _stamp(stamp), "frame_id": imu_frame_id},
-                    "orientation": _quat_msg(q[i]) if has_q else _IDENTITY,
-                    "orientation_covariance": zeros9 if has_q else no_orientation,
-                    "angular_velocity": _xyz(gyro[i]),
-                    "angular_velocity_covariance": zeros9,
-                    "linear_acceleration": _xyz(accel[i]),
-                    "linear_acceleration_covariance": zeros9,
-                }
-                w.write_message(t["imu"], s_imu, msg, log_time=stamp, publish_time=stamp)
-            else:
-                role = roles[k - 1]
-                stamp = int(fix_stamps[role][i])
-                lla = fix_lla[role][i]
-                cov, ctype = fix_cov[role][0][i].tolist(), int(fix_cov[role][1][i])
-                msg = {
-                    "header": {"stamp": _stamp(stamp), "frame_id": frames[role]},
-                    "status": {"status": ros_msgs.STATUS_FIX, "service": ros_msgs.SERVICE_GPS},
-                    "latitude": float(lla[0]),
-                    "longitude": float(lla[1]),
-                    "altitude": float(lla[2]),
-                    "position_covariance": cov,
-                    "position_covariance_type": ctype,
-                }
-                w.write_message(gnss_topics[role], s_fix, msg, log_time=stamp, publish_time=stamp)
+            stamp = int(streams[k][i])
+            mw.add_message(channel_id=channels[k], log_time=stamp, publish_time=stamp, sequence=0, data=rows[k][i].tobytes())
         if extra is not None:
             extra(w)
     return path
@@ -337,30 +367,26 @@ def write_odometry_mcap(
                 "frame_id": frame_id,
             },
         )
+        q_xyzw = np.asarray(q_enu_flu)[:, [1, 2, 3, 0]]
+        odo_rows = cdr.encode_rows(cdr.header_fields(stamps_ns, frame_id) + [
+            ("string", child_frame_id), ("f8", p_enu), ("f8", q_xyzw), ("f8", C_pose.reshape(n, 36)),
+            ("f8", v_flu), ("f8", np.zeros((n, 3))), ("f8", C_twist.reshape(n, 36)),
+        ], n)
+        if n:
+            ref = {
+                "header": {"stamp": _stamp(int(stamps_ns[0])), "frame_id": frame_id},
+                "child_frame_id": child_frame_id,
+                "pose": {"pose": {"position": _xyz(p_enu[0]), "orientation": _quat_msg(q_enu_flu[0])},
+                         "covariance": [float(x) for x in C_pose[0].reshape(36)]},
+                "twist": {"twist": {"linear": _xyz(v_flu[0]), "angular": _xyz((0.0, 0.0, 0.0))},
+                          "covariance": [float(x) for x in C_twist[0].reshape(36)]},
+            }
+            cdr.checked_rows(odo_rows, _reference(s_odom, ref), ros_msgs.ODOMETRY)
+        fix_rows = _navsatfix_rows(s_fix, stamps_ns, fix_frame_id, lla, C_fix, np.full(n, ros_msgs.COVARIANCE_TYPE_KNOWN))
+        ch_odom, ch_fix = _raw_channel(w, odom_topic, s_odom), _raw_channel(w, fix_topic, s_fix)
+        mw = w._writer
         for i in range(n):
             stamp = int(stamps_ns[i])
-            header = {"stamp": _stamp(stamp), "frame_id": frame_id}
-            odom = {
-                "header": header,
-                "child_frame_id": child_frame_id,
-                "pose": {
-                    "pose": {"position": _xyz(p_enu[i]), "orientation": _quat_msg(q_enu_flu[i])},
-                    "covariance": [float(x) for x in C_pose[i].reshape(36)],
-                },
-                "twist": {
-                    "twist": {"linear": _xyz(v_flu[i]), "angular": _xyz((0.0, 0.0, 0.0))},
-                    "covariance": [float(x) for x in C_twist[i].reshape(36)],
-                },
-            }
-            w.write_message(odom_topic, s_odom, odom, log_time=stamp, publish_time=stamp)
-            fix = {
-                "header": {"stamp": _stamp(stamp), "frame_id": fix_frame_id},
-                "status": {"status": ros_msgs.STATUS_FIX, "service": ros_msgs.SERVICE_GPS},
-                "latitude": float(lla[i, 0]),
-                "longitude": float(lla[i, 1]),
-                "altitude": float(lla[i, 2]),
-                "position_covariance": [float(x) for x in C_fix[i].reshape(9)],
-                "position_covariance_type": ros_msgs.COVARIANCE_TYPE_KNOWN,
-            }
-            w.write_message(fix_topic, s_fix, fix, log_time=stamp, publish_time=stamp)
+            mw.add_message(channel_id=ch_odom, log_time=stamp, publish_time=stamp, sequence=0, data=odo_rows[i].tobytes())
+            mw.add_message(channel_id=ch_fix, log_time=stamp, publish_time=stamp, sequence=0, data=fix_rows[i].tobytes())
     return path
