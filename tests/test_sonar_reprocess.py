@@ -103,6 +103,11 @@ def test_reprocess_closes_loops_on_sidescan(mission, tmp_path):
     for f in ("mosaic.png", "mosaic.pgw", "mosaic.prj", "coverage.png", "landmarks.geojson"):
         assert (out / "sonar" / f).is_file(), f
     assert son["coverage_m2"] > 8000.0
+    from jaxslam.batch.index import record_from_summary
+
+    rec = record_from_summary("m", s, skipped=False)  # the batch index's columns
+    assert (rec["sonar_pings"], rec["sonar_loop_closures"]) == (790, son["loop_closures"])
+    assert record_from_summary("m", json.loads((plain / "summary.json").read_text()), skipped=False)["sonar_pings"] is None
 
     def smoothed(folder):
         with np.load(folder / "estimates_smoothed.npz") as z:

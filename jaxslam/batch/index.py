@@ -56,6 +56,9 @@ CSV_COLUMNS = (
     "sigma_v_p95_m",
     "sigma_v_max_m",
     *[f"nis_{s}_{k}" for s in STREAMS for k in ("mean", "in_band", "dof")],
+    "sonar_pings",
+    "sonar_landmarks",
+    "sonar_loop_closures",
     "seconds",
     "output",
     "report",
@@ -99,6 +102,11 @@ def record_from_summary(name: str, summary: Mapping, *, skipped: bool) -> dict:
         rec[f"nis_{s}_mean"] = d.get("mean_nis")
         rec[f"nis_{s}_in_band"] = d.get("fraction_in_95_band")
         rec[f"nis_{s}_dof"] = d.get("dof")
+    son = summary.get("sonar")  # side-scan stage (jaxslam.sonar.mission); absent: no pings
+    rec["sonar_pings"] = None if son is None else son.get("pings_read")
+    rec["sonar_landmarks"] = None if son is None else son.get("landmarks_reobserved", 0)
+    lc = None if son is None else son.get("loop_closures")
+    rec["sonar_loop_closures"] = lc if isinstance(lc, int) or lc is None else 0  # "none: why" -> 0
     rec["seconds"] = summary.get("seconds")
     return rec
 
