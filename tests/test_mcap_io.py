@@ -335,3 +335,12 @@ def test_vectorised_cdr_equals_mcap_ros2(frame_id):
             "header": hdr(i), "child_frame_id": frame_id[::-1] + "x",
             "pose": {"pose": {"position": xyz(v[i, :3]), "orientation": dict(zip("xyzw", map(float, v[i, 3:7])))}, "covariance": list(v[i, 7:43])},
             "twist": {"twist": {"linear": xyz(v[i, 43:46]), "angular": xyz(v[i, 46:49])}, "covariance": list(np.concatenate([v[i, 49:60]] * 4)[:36])}}))
+
+
+def test_cdr_rows_empty_and_stamp_range():
+    from jaxslam.io import cdr
+
+    rows = cdr.encode_rows(cdr.header_fields(np.zeros(0, np.int64), "map") + [("f8", np.zeros((0, 3))), ("u1", np.zeros(0))], 0)
+    assert rows.shape == (0, 4 + 8 + 8 + 24 + 1)  # header 8 + string 4+4 + 3 doubles + uint8
+    with pytest.raises(ValueError, match="int32"):
+        cdr.header_fields(np.array([2**31 * 1_000_000_000], np.int64), "map")

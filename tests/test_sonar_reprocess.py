@@ -2,7 +2,8 @@
 of a mission when present"; :mod:`jaxslam.sonar.mission`).
 
 One simulated mission carries IMU (200 Hz), two GNSS antennas (5 Hz) and side-scan pings (5 Hz)
-of the same motion: the surface-vessel simulator's lawnmower (3 lines, 20 m apart, waves) and
+of the same motion: the surface-vessel simulator's lawnmower (3 lines reached of 4 planned, 20 m
+apart, waves) and
 the side-scan simulator rendering its true poses over a 12 m deep seabed with 12 cylinders
 between the lines. GNSS is lost for the last line (from 140 s to the end, 50 s: an AUV diving
 at the end of its survey): the smoother can only integrate the IMU there, and its error grows to
@@ -108,6 +109,14 @@ def test_reprocess_closes_loops_on_sidescan(mission, tmp_path):
     rec = record_from_summary("m", s, skipped=False)  # the batch index's columns
     assert (rec["sonar_pings"], rec["sonar_loop_closures"]) == (790, son["loop_closures"])
     assert record_from_summary("m", json.loads((plain / "summary.json").read_text()), skipped=False)["sonar_pings"] is None
+    assert son["loop_closure_status"] == "applied"
+    # the fixed-lag smoother: the pings are mapped and detected, no loop is closed, and it says so
+    fl = tmp_path / "fixed_lag"
+    save_config(dataclasses.replace(CFG, smoother=dataclasses.replace(CFG.smoother, mode="fixed_lag")), tmp_path / "fl.yaml")
+    assert main(["reprocess", str(path), "-c", str(tmp_path / "fl.yaml"), "-o", str(fl), "-q"]) == 0
+    sf = json.loads((fl / "summary.json").read_text())["sonar"]
+    assert sf["loop_closures"] == 0 and sf["loop_closure_status"].startswith("none: fixed-lag")
+    assert sf["detections"] >= 15 and (fl / "sonar" / "mosaic.png").is_file() and "error" not in sf
 
     def smoothed(folder):
         with np.load(folder / "estimates_smoothed.npz") as z:
@@ -164,6 +173,18 @@ def test_pass_windows_and_keyframe_gaps():
     d = np.diff(np.r_[-5_000_000, st[k]]) * 1e-9
     assert d.max() <= 0.2 + 1e-9 and d.min() >= 0.15
     np.testing.assert_array_equal(fill_keyframe_gaps(st[:800], fixes[fixes < 800], -5_000_000, 1.0), fixes[fixes < 800])
+    # 1 Hz fixes with +-2 ms stamp jitter: intervals just over max_gap_s are not gaps
+    rng = np.random.default_rng(0)
+    f1 = np.arange(199, 2000, 200)  # a fix every 1 s
+    st1 = st.copy()
+    st1[f1] += rng.integers(-2_000_000, 2_000_001, f1.size)
+    np.testing.assert_array_equal(fill_keyframe_gaps(st1, f1, -5_000_000, 1.0), f1)
+    # slow regular fixes (every 3 s) are the typical interval, not gaps
+    f3 = np.arange(599, 2000, 600)
+    np.testing.assert_array_equal(fill_keyframe_gaps(st, f3, -5_000_000, 1.0)[: f3.size], f3)
+    # a gap before the first fix (alignment long before GNSS) is filled too
+    k0 = fill_keyframe_gaps(st, np.array([999, 1039, 1079]), -5_000_000, 1.0)
+    assert k0[-1] == 1999 and np.diff(np.r_[-5_000_000, st[k0]]).max() <= 200_000_000 + 1
 
 
 def test_sidescan_pose3_factor_jacobian():

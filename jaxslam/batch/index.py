@@ -105,8 +105,7 @@ def record_from_summary(name: str, summary: Mapping, *, skipped: bool) -> dict:
     son = summary.get("sonar")  # side-scan stage (jaxslam.sonar.mission); absent: no pings
     rec["sonar_pings"] = None if son is None else son.get("pings_read")
     rec["sonar_landmarks"] = None if son is None else son.get("landmarks_reobserved", 0)
-    lc = None if son is None else son.get("loop_closures")
-    rec["sonar_loop_closures"] = lc if isinstance(lc, int) or lc is None else 0  # "none: why" -> 0
+    rec["sonar_loop_closures"] = None if son is None else son.get("loop_closures", 0)
     rec["seconds"] = summary.get("seconds")
     return rec
 

@@ -36,6 +36,7 @@ while starting, and JAX warns that forking a process with initialised JAX may de
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -174,6 +175,22 @@ def _read(mission, cfg):
     return read_mission(os.fspath(mission), topics)
 
 
+def _sonar_outputs(write, folder, *, stage, cfg, mission) -> dict:
+    """``write(folder, stage, cfg)`` (:func:`jaxslam.sonar.mission.write_sonar_outputs`); if it
+    fails, its partial ``sonar/`` folder is removed and the error becomes ``summary["sonar"]``
+    (the navigation products are written regardless)."""
+    import shutil
+
+    from jaxslam.sonar.mission import SONAR_DIR
+
+    try:
+        return write(folder, stage, cfg)
+    except Exception as e:
+        shutil.rmtree(Path(folder) / SONAR_DIR, ignore_errors=True)
+        logging.getLogger("jaxslam.reprocess").warning("%s: side-scan outputs failed: %s: %s", mission, type(e).__name__, e)
+        return {**stage.summary, "error": f"outputs: {type(e).__name__}: {e}"}
+
+
 def reprocess_mission(
     mission: os.PathLike | str,
     out: os.PathLike | str,
@@ -230,15 +247,22 @@ def reprocess_mission(
             from jaxslam.sonar.mission import sonar_stage, write_sonar_outputs
 
             t0 = time.perf_counter()
-            stage = sonar_stage(mission, cfg, smoothed)
+            lg = logging.getLogger("jaxslam.reprocess")
+            try:
+                stage = sonar_stage(mission, cfg, smoothed)
+            except Exception as e:  # the navigation products stand without the sonar: keep them
+                lg.warning("%s: side-scan stage failed, navigation written without it: %s: %s", mission, type(e).__name__, e)
+                err = {"topic": cfg.sonar.topic, "error": f"{type(e).__name__}: {e}", "loop_closures": 0,
+                       "loop_closure_status": "none: side-scan stage failed"}
+                sonar_outputs = lambda folder: err  # noqa: E731
+            else:
+                lg.info("%s: side-scan %d pings, %d detections, %s landmarks, loop closures: %s (%s)", mission,
+                        stage.summary["pings_read"], stage.summary.get("detections", 0), stage.summary.get("landmarks", 0),
+                        stage.summary["loop_closures"], stage.summary["loop_closure_status"])
+                if stage.corrected is not None:
+                    smoothed = stage.corrected
+                sonar_outputs = functools.partial(_sonar_outputs, write_sonar_outputs, stage=stage, cfg=cfg, mission=mission)
             timings["sonar"] = time.perf_counter() - t0
-            logging.getLogger("jaxslam.reprocess").info(
-                "%s: side-scan %d pings, %d detections, %s landmarks, loop closures: %s", mission,
-                stage.summary["pings_read"], stage.summary.get("detections", 0), stage.summary.get("landmarks", 0),
-                stage.summary["loop_closures"])
-            if stage.corrected is not None:
-                smoothed = stage.corrected
-            sonar_outputs = lambda folder: write_sonar_outputs(folder, stage, cfg)  # noqa: E731
     label = os.fspath(mission) if mission_label is None else mission_label
     return write_outputs(
         out,

@@ -28,6 +28,8 @@ Field = tuple[str, Union[str, np.ndarray]]
 def header_fields(stamps_ns: np.ndarray, frame_id: str) -> list[Field]:
     """``std_msgs/Header`` fields (stamp sec / nanosec, frame_id) for :func:`encode_rows`."""
     sec, nsec = np.divmod(np.asarray(stamps_ns, np.int64), 1_000_000_000)
+    if sec.size and (sec.min() < -(2**31) or sec.max() >= 2**31):
+        raise ValueError(f"stamp outside the int32 seconds of builtin_interfaces/Time: {int(sec.max())} s")
     return [("i4", sec), ("u4", nsec), ("string", frame_id)]
 
 
@@ -46,9 +48,10 @@ def encode_rows(fields: Sequence[Field], n: int) -> np.ndarray:
             off += b.size
             continue
         dt = np.dtype("<" + kind)
-        arr = np.ascontiguousarray(np.asarray(val).astype(dt, casting="unsafe").reshape(n, -1))
+        width = int(np.prod(np.shape(val)[1:], dtype=np.int64))  # 1 for (n,) values
+        arr = np.ascontiguousarray(np.asarray(val).astype(dt, casting="unsafe").reshape(n, width))
         off += (-off) % dt.itemsize
-        raw = arr.view(np.uint8).reshape(n, -1)
+        raw = arr.view(np.uint8).reshape(n, width * dt.itemsize)
         plan.append((off, raw))
         off += raw.shape[1]
     out = np.zeros((n, 4 + off), np.uint8)

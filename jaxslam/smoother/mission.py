@@ -1,6 +1,8 @@
 """Mission smoothing: the INS/GNSS factor graph of a whole mission (thesis ch. 6, 9.3).
 
-Keyframes at every GNSS epoch the filter used (plus its initial epoch). Variables per
+Keyframes at every GNSS epoch the filter used (plus its initial epoch) and, in GNSS gaps longer
+than ``smoother.max_keyframe_gap_s`` (and a tail after the last fix), about one fix interval
+apart (`fill_keyframe_gaps`). Variables per
 keyframe: pose ``T_ned_body`` (POSE3, 4x4; GTSAM's right retraction ``T Exp([phi; rho])``),
 velocity NED (3) and IMU bias ``[b_a, b_g]`` (6). Factors:
 
@@ -17,7 +19,7 @@ Solved by the sparse Levenberg-Marquardt of ``jaxslam.smoother.solver``, initial
 filter. The covariance of each keyframe is its joint marginal (``Marginals``) mapped from GTSAM's
 tangent ``[phi_body, rho_body, v, b_a, b_g]`` to the repository's error state
 ``[dp, dv, dtheta_ned, d b_a, d b_g]`` (``dtheta = R phi``, ``dp = R rho`` to first order).
-The products are at the keyframe stamps (GNSS rate).
+The products are at the keyframe stamps (GNSS rate, gaps filled).
 
 Keyframe spacing is the GNSS epoch spacing (5 Hz for the default receivers): it is a
 configuration choice of the data, not of the smoother; a one-hour mission at 5 Hz has 18 001
@@ -240,10 +242,11 @@ def _interp_states(sol: NavSolution, stamps: np.ndarray):
 
 def fill_keyframe_gaps(stamps: np.ndarray, key_ev: np.ndarray, t0_ns: int, max_gap_s: float) -> np.ndarray:
     """Keyframe events: ``key_ev`` (events with a fix, increasing) plus events inserted in every
-    interval (from ``t0_ns`` through the last event ``stamps[-1]``) longer than ``max_gap_s``: a
-    GNSS gap, or the tail after the last fix, is cut into equal pieces about as long as the
-    median fix interval (so the padded preintegration length stays that of the fixes), at the
-    nearest events. The IMU keeps the smoother going through a gap; without keyframes there it
+    interval (from ``t0_ns`` through the last event ``stamps[-1]``) longer than ``max_gap_s`` and
+    than 1.5 median intervals: a GNSS gap, or the tail after the last fix, is cut into equal
+    pieces about as long as the median fix interval (``max_gap_s`` if every interval is long;
+    the padded preintegration length stays that of the fixes), each at the first event at or
+    after its time. The IMU keeps the smoother going through a gap; without keyframes there it
     would neither report the gap nor let other factors (side-scan landmarks) act on it."""
     stamps = np.asarray(stamps, np.int64)
     key_ev = np.asarray(key_ev, np.int64)
@@ -251,11 +254,12 @@ def fill_keyframe_gaps(stamps: np.ndarray, key_ev: np.ndarray, t0_ns: int, max_g
     ends = np.concatenate([key_ev, [stamps.size - 1]])
     t_prev = np.concatenate([[t0_ns], stamps[ends[:-1]]])
     span = stamps[ends] - t_prev
-    long = span > gap
+    typical = float(np.median(span))  # the fix interval (most intervals)
+    long = span > max(gap, 1.5 * typical)  # stamp jitter around max_gap_s is not a gap
     if not np.any(long):
         return key_ev
     piece = float(np.median(span[~long])) if np.any(~long) else gap
-    piece = min(max(piece, 1e-3 * 1e9), gap)
+    piece = max(piece, 1e6)  # >= 1 ms
     out = [key_ev]
     for k in np.nonzero(long)[0]:  # the long intervals only (dropouts: few)
         n = int(np.ceil(span[k] / piece))
@@ -276,6 +280,7 @@ def mission_problem(cfg: Config, prep: Prepared, filt: NavSolution, fs0: FilterS
     has, y = flat(tl.has), flat(tl.y)
     real = st >= 0
     st, dt, gyro, acc, has, y = st[real], dt[real], gyro[real], acc[real], has[real], y[real]
+    has, y = has[:, : len(prep.roles)], y[:, : len(prep.roles)]  # GNSS only (not AHRS yaw)
     key_ev = fill_keyframe_gaps(st, np.nonzero(has.any(axis=1))[0], int(tl.t0_ns), cfg.smoother.max_keyframe_gap_s)
     key_stamp = np.concatenate([[tl.t0_ns], st[key_ev]]).astype(np.int64)
     # events of interval k: (key_ev[k-1], key_ev[k]]  (interval 0 starts at the initial state)

@@ -285,6 +285,7 @@ def observations_from_maps(
     detector=None,
     noise=None,
     factor_noise=None,
+    kf_stamp_ns: Optional[np.ndarray] = None,
 ) -> MapObservations:
     """Steps 2-4 of the module notes: local maps of ``pings`` at ``poses`` (the dead-reckoned
     ones, with covariance) in ``windows``, object detections, JCBB association across maps, and
@@ -293,7 +294,9 @@ def observations_from_maps(
 
     noise: the detections' :class:`jaxslam.sonar.landmarks.DetectionNoise` for association
     (default one); factor_noise: the one behind the observations' ``sigma`` (default: ``noise``),
-    e.g. without the layover term when the factor models the layover."""
+    e.g. without the layover term when the factor models the layover. kf_stamp_ns: (N,) the
+    keyframes' stamps; given, a detection's keyframe is the one nearest in *time* to its crossing
+    ping (keyframes may be denser than pings), else the nearest in ping index."""
     from jaxslam.sonar import geometry, maps, mosaic, swath
     from jaxslam.sonar import landmarks as lmk
 
@@ -309,7 +312,10 @@ def observations_from_maps(
         a, b = layers[li].ping_range
         for j in range(len(det)):
             i = _crossing_ping(det.p_ned[j], p_s, fwd, a, b)
-            k = int(np.argmin(np.abs(kf - i)))
+            if kf_stamp_ns is None:
+                k = int(np.argmin(np.abs(kf - i)))
+            else:
+                k = int(np.argmin(np.abs(np.asarray(kf_stamp_ns, np.int64) - int(pings.stamp_ns[i]))))
             Rk, tk = X_kf[k, :2, :2], X_kf[k, :2, 2]
             z = Rk.T @ (det.p_ned[j] - tk)
             G = det.meas_cov[j]

@@ -5,8 +5,9 @@ When a mission log carries side-scan pings on ``cfg.sonar.topic`` (the
 ``jaxslam_msgs/msg/SideScanPing`` layout of :mod:`jaxslam.sonar.io_mcap`), reprocess runs this
 stage after the INS/GNSS smoother:
 
-1. **Ping poses** from the smoothed trajectory (keyframes at the GNSS epochs) interpolated to the
-   ping stamps, with its position / attitude marginals (:func:`ping_poses_from_solution`).
+1. **Ping poses** from the smoothed trajectory (keyframes at the GNSS epochs and, in GNSS gaps,
+   about one fix interval apart) interpolated to the ping stamps, with its position / attitude
+   marginals (:func:`ping_poses_from_solution`).
 2. **Passes.** The pings are cut into straight passes where the heading turns by more than
    ``turn_deg`` from the pass's start (:func:`pass_windows`), each split into local maps of at most
    ``max_pings``; pings of passes too short to map (the turns) are counted, not used.
@@ -47,7 +48,7 @@ import numpy as np
 from jaxslam.smoother import robust_factors as rf
 from jaxslam.smoother.graph import POSE3, FactorKind, Factors, Graph, Values
 from jaxslam.smoother.noise import Gaussian
-from jaxslam.sonar.closures import LANDMARK4, LANDMARK_SHAPE_PRIOR, MapObservations, observations_from_maps, sidescan_observation
+from jaxslam.sonar.closures import LANDMARK4, LANDMARK_SHAPE_PRIOR, MapObservations, _ss_res, observations_from_maps
 from jaxslam.sonar.landmarks import DetectionNoise
 from jaxslam.sonar.types import PingPoses, SideScanPings, SonarMounting
 
@@ -72,14 +73,11 @@ def mission_has_topic(mission: os.PathLike | str, topic: str) -> bool:
     is read from MCAP only)."""
     from mcap.reader import make_reader
 
-    path = Path(mission)
-    if path.is_dir():
-        files = sorted(path.glob("*.mcap"))
-        if not files:
-            return False
-        path = files[0]
-    if path.suffix.lower() != ".mcap":
+    from jaxslam.io.mcap_reader import resolve_mcap_path
+
+    if not Path(mission).is_dir() and Path(mission).suffix.lower() != ".mcap":
         return False
+    path = resolve_mcap_path(mission)  # the navigation streams were read from it already
     try:
         with open(path, "rb") as f:
             reader = make_reader(f)
@@ -142,10 +140,11 @@ def se2_of_pose3(T: jax.Array) -> jax.Array:
 
 
 def _ss3_res(psi, xs, p):
-    """params ``p`` (5,): measured ``z`` (2,), altitude ``h``, transducer lever ``(x, y)``."""
+    """:data:`jaxslam.sonar.closures.SIDESCAN_LANDMARK`'s residual (params ``p`` (5,): measured
+    ``z`` (2,), altitude ``h``, transducer lever ``(x, y)``) on the pose's horizontal part,
+    switched."""
     f, _ = rf.switch_function(psi)
-    r = sidescan_observation(se2_of_pose3(xs[0]), xs[1], p[2], p[3:5]) - p[:2]
-    return f(xs[2][0]) * r
+    return f(xs[2][0]) * _ss_res((se2_of_pose3(xs[0]), xs[1]), p)
 
 
 @functools.cache
@@ -242,20 +241,24 @@ def sonar_stage(
     windows, unmapped = pass_windows(poses.R_ned_frd, max_pings)
     summary.update(pings_in_turns=int(unmapped), local_maps=len(windows))
     key_in, key_ping = _keyframe_pings(np.asarray(sol.stamp_ns), pings.stamp_ns)
-    Tk = np.asarray(smoothed.values[POSE3])
-    X_kf = slam.se2_from_ned(Tk[key_in, :3, 3], Tk[key_in, :3, :3])
+    from jaxslam.lie import so3
+
+    R_kf = np.asarray(jax.vmap(so3.from_quat)(jnp.asarray(sol.q_ned_frd[key_in])))
+    X_kf = slam.se2_from_ned(np.asarray(sol.p_ned)[key_in], R_kf)
     res = float(sc.resolution_m)
     # detections of one object on opposite passes differ by twice its layover (``h zeta / g``:
     # metres at near range, more than the navigation's cm under GNSS): JCBB gates with an
     # across-track layover sigma for ``sigma_zeta = zeta_prior[1]``; the factors model the
     # layover themselves and get the detector's sigma only
     bottom = swath.track_bottom(pings)
-    h_med = float(np.nanmedian(bottom.altitude_m))
+    alt = np.asarray(bottom.altitude_m, np.float64)
+    h_med = float(np.median(alt[np.isfinite(alt)])) if np.isfinite(alt).any() else 10.0  # m, no bottom found: a typical altitude
     noise = DetectionNoise(layover_m2=h_med * float(zeta_prior[1]))
-    obs = observations_from_maps(pings, poses, mounting, key_ping, X_kf, windows, resolution_m=res, noise=noise, factor_noise=DetectionNoise()) if windows else None
+    obs = observations_from_maps(pings, poses, mounting, key_ping, X_kf, windows, resolution_m=res, noise=noise,
+                                 factor_noise=DetectionNoise(), kf_stamp_ns=np.asarray(sol.stamp_ns)[key_in]) if windows else None
     empty = np.zeros((0, 4)), np.zeros((0, 2, 2))
     if obs is None or obs.z.shape[0] == 0:
-        summary.update(detections=0, landmarks=0, loop_closures="none: no detections", seconds=round(time.perf_counter() - t0, 3))
+        summary.update(detections=0, landmarks=0, loop_closures=0, loop_closure_status="none: no detections", seconds=round(time.perf_counter() - t0, 3))
         return SonarStage(None, *empty, obs, np.zeros(0), pings, poses, summary)
     # landmarks seen in at least `min_maps` local maps (the others close no loop)
     ids, inv = np.unique(obs.assoc, return_inverse=True)
@@ -267,7 +270,7 @@ def sonar_stage(
     fixed_lag = smoothed.windows is not None
     if fixed_lag or not use.any():
         why = "none: fixed-lag smoother (loop closures need smoother.mode: batch)" if fixed_lag else "none: no landmark re-observed in another local map"
-        summary.update(loop_closures=why, seconds=round(time.perf_counter() - t0, 3))
+        summary.update(loop_closures=0, loop_closure_status=why, seconds=round(time.perf_counter() - t0, 3))
         return SonarStage(None, *empty, obs, np.zeros(0), pings, poses, summary)
     sel = np.nonzero(use)[0]
     lm_of = np.unique(inv[sel], return_inverse=True)[1]
@@ -275,7 +278,7 @@ def sonar_stage(
     key = key_in[obs.keyframe[sel]]  # mission keyframe index of each observation
     # altitude of the transducer above the seabed at the observing ping (bottom tracked)
     h = np.asarray(bottom.altitude_m, np.float64)[obs.ping[sel]]
-    h = np.where(np.isfinite(h), h, np.nanmedian(h) if np.isfinite(h).any() else 10.0)
+    h = np.where(np.isfinite(h), h, h_med)
     prm = np.concatenate([obs.z[sel], h[:, None], np.broadcast_to(mounting.lever_arm_frd[:2], (Mo, 2))], axis=1)
     sw_ids = np.arange(Mo)
     psi = "linear"
@@ -305,15 +308,19 @@ def sonar_stage(
     except Exception as e:  # singular information (a landmark seen from one side only): report NaN
         log.warning("landmark covariances unavailable: %s", e)
         lm_cov[:] = np.nan
+    corrected_sol = dataclasses.replace(corrected_sol, extra={
+        **corrected_sol.extra, "cost": float(out.cost), "initial_cost": float(out.initial_cost), "iterations": int(out.iterations)})
+    t_solve = time.perf_counter() - t1
     corrected = dataclasses.replace(
         smoothed, solution=corrected_sol, cost=float(out.cost), initial_cost=float(out.initial_cost),
         iterations=int(out.iterations), result=out.result, graph=graph, values=v,
-        timings={**smoothed.timings, "loop_closure_solve_s": time.perf_counter() - t1},
+        seconds=smoothed.seconds + t_solve, timings={**(smoothed.timings or {}), "loop_closure_solve_s": t_solve},
     )
     shift = np.linalg.norm(corrected_sol.p_ned[:, :2] - sol.p_ned[:, :2], axis=1)
     poses_c, _ = ping_poses_from_solution(corrected_sol, pings.stamp_ns)
     summary.update(
-        loop_closures=int(np.sum(sw > 0.5)),
+        loop_closures=int(np.sum(sw > 0.5)),  # observations of re-observed landmarks kept (switch > 0.5)
+        loop_closure_status="applied",
         observations=int(Mo),
         switched_off=int(np.sum(sw <= 0.5)),
         solve={"result": str(out.result), "iterations": int(out.iterations), "initial_cost": float(out.initial_cost), "cost": float(out.cost)},
@@ -364,6 +371,10 @@ def write_sonar_outputs(outdir: os.PathLike | str, stage: SonarStage, cfg, windo
         found, _ = mosaic.collect_landmarks(layers) if layers else ([], 0)
         source = "detections associated across local maps (no loop closure)"
         gj = mosaic.landmarks_geojson(found, stage.poses.origin_lla, res)
+    for f in gj["features"]:  # a covariance that could not be computed is null, not NaN
+        pr = f["properties"]
+        if not np.all(np.isfinite(pr["cov_ne_m2"])):
+            pr.update(cov_ne_m2=None, sigma_major_m=None, sigma_minor_m=None, major_axis_azimuth_deg=None)
     atomic_write_text(out / "landmarks.geojson", json.dumps(gj, allow_nan=False) + "\n")
     summary["landmarks_geojson"] = {"file": f"{SONAR_DIR}/landmarks.geojson", "features": len(gj["features"]), "source": source}
     summary["folder"] = SONAR_DIR
