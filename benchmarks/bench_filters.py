@@ -36,6 +36,12 @@ what it would take on an idle machine. Ratios are printed for both.
   ``jax.jit(nav.run(..., checkpoint=False))``) over the whole timeline in one call, inputs
   already on the device. Per IMU step = seconds / IMU samples propagated (padding slots of the
   blocked timeline and the GNSS updates are included in the cost).
+* ``nav_epochs`` (ESKF, bare): ``jaxslam.filters.nav_epochs.run_epochs``, the same filter as the
+  ``nav.run`` row (checked: largest difference of the block states and covariances printed) with
+  one scan step per GNSS epoch (parallel-in-time strapdown, batched covariance flushes) instead
+  of one per IMU sample; its host-side layout (``build_epoch_layout``) is timed separately and
+  not included, like ``prepare()`` is not in the bare row. Printed next to ``nav.run`` with the
+  ratio of the two (same run).
 * ``run_filter``: ``pipeline.run_filter(log, cfg)`` end to end from an in-memory ``MissionLog``
   (no file reading): GNSS to NED, alignment, timeline, chunked scans, host copies, NavSolution.
   Its "compile" column is first call minus best warm call. Its chunks are padded to a power of
@@ -97,7 +103,7 @@ import numpy as np
 import jaxslam  # noqa: F401  (float64)
 from jaxslam import pipeline
 from jaxslam.config import Config, FilterConfig, InitialConfig
-from jaxslam.filters import nav
+from jaxslam.filters import nav, nav_epochs
 from jaxslam.lie import so3
 from jaxslam.measurements import GnssFixes, ImuSamples, MissionLog
 from jaxslam.models import ins
@@ -268,7 +274,52 @@ def setup_jaxslam(pb: Problem, ftype: str, data_label: str, rounds: int) -> tupl
         Contender(rf["name"], lambda: pipeline.run_filter(pb.log, pb.cfg, ftype, progress=False), n, rf,
                   max_rounds=rounds - 1, times=[warm_s], cpu_times=[warm_cpu]),
     ]
-    return cs, dict(core=core, fs0=fs0, arrays=arrays, sol=sol, scan=scan)
+    ex = dict(core=core, fs0=fs0, arrays=arrays, sol=sol, scan=scan)
+    if ftype == "eskf" and pb.cfg.filter.covariance_interval_s > 0.0:
+        c, ex["epochs"] = setup_epochs(pb, fs0, out, data_label, rmse)
+        cs.insert(1, c)
+    return cs, ex
+
+
+_run_epochs = jax.jit(nav_epochs.run_epochs)
+
+
+def _max_rel_diff(a, b) -> float:
+    """Largest difference relative to the field's largest magnitude, over the block states,
+    covariances and per-slot innovations of two ``RunOutput``."""
+    pairs = [(a.states.x.R, b.states.x.R), (a.states.x.v, b.states.x.v), (a.states.x.p, b.states.x.p),
+             (a.states.x.ba, b.states.x.ba), (a.states.x.bg, b.states.x.bg), (a.states.P, b.states.P)]
+    pairs += [(da.innovation, db.innovation) for da, db in zip(a.diag, b.diag)]
+    pairs += [(da.nis, db.nis) for da, db in zip(a.diag, b.diag)]
+    out = 0.0
+    for x, y in pairs:
+        x, y = np.asarray(x), np.asarray(y)
+        out = max(out, float(np.max(np.abs(x - y)) / max(float(np.max(np.abs(y))), 1e-300)))
+    return out
+
+
+def setup_epochs(pb: Problem, fs0, ref_out, data_label: str, rmse: float) -> tuple[Contender, dict]:
+    """The ESKF through ``nav_epochs.run_epochs`` on the same timeline: host layout (timed),
+    compile, equality with the bare ``nav.run`` output, contender."""
+    arrays_np = pb.prep.timeline.arrays()
+    lay, layout_s = wall(nav_epochs.build_epoch_layout, arrays_np, pb.cfg.filter.covariance_interval_s,
+                         pb.params.mode)
+    lay = jax.device_put(lay)
+    _, lower_s, compile_s = aot_compile(_run_epochs, pb.params, fs0, lay)
+    out, _ = wall(_run_epochs, pb.params, fs0, lay)
+    n = pb.n_imu
+    E, M = lay.dt.shape
+    row = dict(
+        bench=BENCH, name="jaxslam.eskf.nav_epochs", filter="eskf", path="nav_epochs (bare scan)",
+        data=data_label, compile_s=lower_s + compile_s, trace_lower_s=lower_s, xla_compile_s=compile_s,
+        imu_steps=n, fix_epochs=pb.n_fix_epochs, epochs=E, epoch_len=M, layout_host_s=layout_s,
+        max_rel_diff_vs_nav_run=_max_rel_diff(out, ref_out), pos_rmse_m=rmse,
+        finite=bool(np.all(np.isfinite(np.asarray(out.final.P)))),
+    )
+    print(f"# nav_epochs: {E} epochs x {M} slots, layout {layout_s:.2f} s (host), largest difference "
+          f"from nav.run {row['max_rel_diff_vs_nav_run']:.1e} of the field scale")
+    c = Contender(row["name"], lambda: _run_epochs(pb.params, fs0, lay), n, row, reps=_reps(n))
+    return c, dict(layout=lay, fn=_run_epochs)
 
 
 # ============================================================================================
@@ -825,6 +876,20 @@ def profile_jaxslam(pb: Problem, ftype: str, ex: dict, bare_us_row: float, rf_s:
         f" CPU us each untraced; most per step: {topc}; most time (traced, run x"
         f"{tr['traced_s'] / best_sub:.0f}): {top}")
 
+    if "epochs" in ex:  # the epoch layout on the same 64 blocks
+        sub_np = {kk: v[:nb] for kk, v in tl.arrays().items()}
+        lay = nav_epochs.build_epoch_layout(sub_np, pb.cfg.filter.covariance_interval_s, params.mode)
+        fn = ex["epochs"]["fn"]
+        aot_compile(fn, params, fs0, lay)
+        wall(fn, params, fs0, lay)
+        best_e = min(wall_cpu(fn, params, fs0, lay)[2] for _ in range(k + 2))
+        tr = _trace_thunks(fn, (params, fs0, lay), n_sub)
+        topc = ", ".join(f"{kd} {c:.1f}" for kd, c in tr["top_count"])
+        E_sub = lay.dt.shape[0]
+        add("nav_epochs: XLA CPU thunks per IMU step (traced)", best_e / n_sub * 1e6,
+            f"{tr['thunks_per_step']:.1f} thunks/step ({tr['thunks_per_step'] * n_sub / E_sub:.0f} per epoch) = "
+            f"{best_e / n_sub * 1e6 / tr['thunks_per_step']:.2f} CPU us each untraced; most per step: {topc}")
+
     # run_filter overhead (host side)
     _, prep_s = wall(pipeline.prepare, pb.log, pb.cfg)
     with CompileCounter() as cc:
@@ -916,7 +981,8 @@ def main(argv=None) -> int:
             r["compile_s"] = max(r["first_call_s"] - r["run_s"], 0.0)
         by[r["name"]] = r
         emit(dict(r, mode=mode), a.json)
-    rows = [by[f"jaxslam.{f}.{p}"] for f in ("eskf", "ukfm") for p in ("nav_run", "run_filter")]
+    rows = [by[f"jaxslam.{f}.{p}"] for f in ("eskf", "ukfm") for p in ("nav_run", "nav_epochs", "run_filter")
+            if f"jaxslam.{f}.{p}" in by]
     peers = [by[n] for n in ("jaxslam.ukfm.nav_run_slice", "filterpy.ukf", "dynamax.ukf") if n in by]
 
     print()
@@ -927,7 +993,9 @@ def main(argv=None) -> int:
     # ---- hour
     hour_rows = []
     for ftype in ("eskf", "ukfm"):
-        for path in ("nav_run", "run_filter"):
+        for path in ("nav_run", "nav_epochs", "run_filter"):
+            if f"jaxslam.{ftype}.{path}" not in by:
+                continue
             r = by[f"jaxslam.{ftype}.{path}"]
             measured = duration >= 3600.0 - 1e-6
             scale = 1.0 if measured else HOUR_IMU_STEPS / r["imu_steps"]
@@ -976,6 +1044,8 @@ def main(argv=None) -> int:
         ratio("dynamax / ukfm bare scan, whole log", "dynamax.ukf", f"{U}.nav_run", 1.0)
         ratio("filterpy / ukfm run_filter", "filterpy.ukf", f"{U}.run_filter", TARGET_VS_FILTERPY)
         ratio("dynamax / ukfm run_filter", "dynamax.ukf", f"{U}.run_filter", 1.0)
+    if f"{E}.nav_epochs" in by:
+        ratio("eskf nav.run / nav_epochs, bare scans", f"{E}.nav_run", f"{E}.nav_epochs", nan)
     ratio("ukfm / eskf, bare scan", f"{U}.nav_run", f"{E}.nav_run", nan)
     ratio("ukfm / eskf, run_filter", f"{U}.run_filter", f"{E}.run_filter", nan)
     ratio("run_filter / bare scan, eskf", f"{E}.run_filter", f"{E}.nav_run", nan)

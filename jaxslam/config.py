@@ -62,6 +62,12 @@ class ImuConfig:
     # 1-sigma of the initial biases as fitted by `jaxslam calibrate` (informational)
     initial_accel_bias_sigma: Optional[tuple[float, float, float]] = None
     initial_gyro_bias_sigma: Optional[tuple[float, float, float]] = None
+    # AHRS aiding: the yaw of the IMU message's orientation (an AHRS / magnetometer heading) as a
+    # measurement, 1-sigma in deg (None: not used), at most this rate (Hz), after subtracting the
+    # offset (deg: AHRS yaw minus true yaw, e.g. magnetic declination or the AHRS's own zero)
+    orientation_yaw_sigma_deg: Optional[float] = None
+    orientation_yaw_rate_hz: float = 10.0
+    orientation_yaw_offset_deg: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +115,9 @@ class FilterConfig:
     # ESKF: propagate the covariance every this many seconds (error dynamics averaged in
     # between, Groves 14.2.5); 0 = at every IMU step
     covariance_interval_s: float = 0.05
+    # ESKF driver: "epochs" (one scan step per GNSS epoch, jaxslam.filters.nav_epochs; needs
+    # covariance_interval_s > 0) or "slots" (one per IMU sample, jaxslam.filters.nav); same result
+    eskf_engine: str = "epochs"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,7 +264,12 @@ def _validate(cfg: Config) -> Config:
         "initial.sigma_accel_bias": cfg.initial.sigma_accel_bias,
         "initial.sigma_gyro_bias": cfg.initial.sigma_gyro_bias,
         "initial.alignment_window_s": cfg.initial.alignment_window_s,
+        "imu.orientation_yaw_rate_hz": cfg.imu.orientation_yaw_rate_hz,
     }
+    if cfg.imu.orientation_yaw_sigma_deg is not None:
+        positive["imu.orientation_yaw_sigma_deg"] = cfg.imu.orientation_yaw_sigma_deg
+    if not math.isfinite(cfg.imu.orientation_yaw_offset_deg):
+        raise ConfigError(f"imu.orientation_yaw_offset_deg: must be finite, got {cfg.imu.orientation_yaw_offset_deg}")
     if cfg.gnss.secondary is not None:
         positive["gnss.secondary.sigma_horizontal"] = cfg.gnss.secondary.sigma_horizontal
         positive["gnss.secondary.sigma_vertical"] = cfg.gnss.secondary.sigma_vertical
@@ -278,6 +292,8 @@ def _validate(cfg: Config) -> Config:
         raise ConfigError(f"smoother.max_keyframe_gap_s: must be finite and > 0, got {sm.max_keyframe_gap_s}")
     if cfg.filter.type not in ("ukfm", "eskf"):
         raise ConfigError(f"filter.type: must be 'ukfm' or 'eskf', got {cfg.filter.type!r}")
+    if cfg.filter.eskf_engine not in ("epochs", "slots"):
+        raise ConfigError(f"filter.eskf_engine: must be 'epochs' or 'slots', got {cfg.filter.eskf_engine!r}")
     if cfg.filter.ukf_weights not in ("unscented", "symmetric"):
         raise ConfigError(
             f"filter.ukf_weights: must be 'unscented' or 'symmetric', got {cfg.filter.ukf_weights!r}"

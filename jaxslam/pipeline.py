@@ -60,6 +60,7 @@ class Prepared:
     alignment: _alignment.Alignment
     timeline: Timeline
     imu_rate_hz: float
+    yaw_stream: bool = False  # the timeline's last stream is AHRS yaw (imu.orientation_yaw_*)
 
 
 def _antenna_roles(log: MissionLog, cfg: Config) -> tuple[str, ...]:
@@ -73,6 +74,7 @@ def _antenna_roles(log: MissionLog, cfg: Config) -> tuple[str, ...]:
 _lla_to_ned = jax.jit(jax.vmap(geodesy.lla_to_ned, in_axes=(0, None)))
 _ned_to_lla = jax.jit(jax.vmap(geodesy.ned_to_lla, in_axes=(0, None)))
 _to_quat = jax.jit(jax.vmap(so3.to_quat))
+_from_quat = jax.jit(jax.vmap(so3.from_quat))
 
 
 def _fixes_ned(log: MissionLog, origin: np.ndarray, role: str):
@@ -88,6 +90,35 @@ def mounted_imu(log: MissionLog, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
         return log.imu.gyro_frd, log.imu.accel_frd
     R = np.asarray(euler.euler_to_matrix(jnp.asarray(rpy)))
     return log.imu.gyro_frd @ R.T, log.imu.accel_frd @ R.T
+
+
+def ahrs_yaw(log: MissionLog, cfg: Config, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """AHRS yaw measurements from the IMU messages' orientation (``imu.orientation_yaw_*``):
+    ``(stamp_ns (M,), y (M, 3) = [yaw, 0, 0] rad, cov (M, 3, 3) NaN)``, the yaw of the body x axis
+    (the IMU orientation composed with ``imu.mounting_rpy_deg``) minus the configured offset, at
+    most ``orientation_yaw_rate_hz`` (every m-th sample with a valid orientation). Raises
+    InputError naming the topic when the messages carry no orientation."""
+    from jaxslam.io.errors import InputError
+
+    q = log.imu.q_ned_frd
+    ok = np.zeros(log.imu.n, bool) if q is None else np.all(np.isfinite(np.asarray(q)), axis=1)
+    if not ok.any():
+        raise InputError(
+            "imu.orientation_yaw_sigma_deg is set but no IMU message carries an orientation "
+            "(orientation_covariance[0] = -1 in every message)", file=log.source, topic=log.imu.topic,
+            field="orientation", kind="schema")
+    idx = np.nonzero(ok)[0]
+    m = max(1, int(round(rate_hz / cfg.imu.orientation_yaw_rate_hz)))
+    idx = idx[::m]
+    R = np.asarray(_from_quat(jnp.asarray(np.asarray(q, np.float64)[idx])))
+    rpy = np.deg2rad(np.asarray(cfg.imu.mounting_rpy_deg, dtype=float))
+    if np.any(rpy):  # R_ned_body = R_ned_imu R_imu_body, R_imu_body = R_body_imu^T
+        R = R @ np.asarray(euler.euler_to_matrix(jnp.asarray(rpy))).T
+    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0]) - np.deg2rad(cfg.imu.orientation_yaw_offset_deg)
+    yaw = np.arctan2(np.sin(yaw), np.cos(yaw))
+    y = np.zeros((idx.size, 3))
+    y[:, 0] = yaw
+    return np.asarray(log.imu.stamp_ns)[idx], y, np.full((idx.size, 3, 3), np.nan)
 
 
 def prepare(log: MissionLog, cfg: Config, block_size: Optional[int] = None) -> Prepared:
@@ -129,11 +160,13 @@ def prepare(log: MissionLog, cfg: Config, block_size: Optional[int] = None) -> P
     dt_imu = np.median(np.diff(log.imu.stamp_ns)) * 1e-9
     rate = 1.0 / dt_imu
     every = max(1, int(round(rate / cfg.output.rate_hz)))
+    yaw_stream = cfg.imu.orientation_yaw_sigma_deg is not None
+    streams = fixes + ([ahrs_yaw(log, cfg, rate)] if yaw_stream else [])
     tl = build_timeline(
         log.imu.stamp_ns,
         gyro,
         accel,
-        fixes,
+        streams,
         start_index=al.start_index,
         output_every=every,
         block_size=block_size,
@@ -141,7 +174,8 @@ def prepare(log: MissionLog, cfg: Config, block_size: Optional[int] = None) -> P
     )
     topics = tuple(log.gnss[r.split("_", 1)[1]].topic for r in roles)
     return Prepared(
-        origin_lla=origin, roles=roles, topics=topics, alignment=al, timeline=tl, imu_rate_hz=rate
+        origin_lla=origin, roles=roles, topics=topics, alignment=al, timeline=tl, imu_rate_hz=rate,
+        yaw_stream=yaw_stream,
     )
 
 
@@ -194,6 +228,8 @@ def nav_params(cfg: Config, prep: Prepared) -> nav.NavFilterParams:
         gate_heading=jnp.asarray(gate1),
         mode=cfg.gnss.mode,
         use_message_covariance=cfg.gnss.use_message_covariance,
+        yaw_aiding=prep.yaw_stream,
+        sigma_yaw_aid=jnp.asarray(np.deg2rad(cfg.imu.orientation_yaw_sigma_deg or 1.0)),
     )
 
 
@@ -252,6 +288,32 @@ def _run_chunk(core, params, fs0, arrays):
     return nav.run(core, params, fs0, arrays, checkpoint=False)
 
 
+@jax.jit
+def _run_epochs_chunk(params, fs0, layout):
+    from jaxslam.filters import nav_epochs
+
+    return nav_epochs.run_epochs(params, fs0, layout)
+
+
+def _epoch_runner(cfg: Config, params: nav.NavFilterParams, arrays: dict, C: int):
+    """``run(fs, chunk) -> RunOutput`` over :mod:`jaxslam.filters.nav_epochs` (equal to
+    ``_run_chunk`` with the deferred ESKF): epoch length, flush rows and records per epoch fixed
+    from the whole mission's layout, epochs per chunk padded to a power of two, so a mission's
+    chunks share a handful of compilations."""
+    from jaxslam.filters import nav_epochs
+
+    kw = dict(interval_s=cfg.filter.covariance_interval_s, mode=params.mode, yaw_aiding=params.yaw_aiding)
+    whole = nav_epochs.build_epoch_layout(arrays, **kw)
+    shape = dict(epoch_len=int(whole.dt.shape[1]), n_segments=whole.n_segments, n_records=int(whole.rec_x.shape[1]))
+    del whole
+
+    def run(fs, chunk):
+        lay = nav_epochs.build_epoch_layout(_pad_blocks(chunk, C), **kw, **shape, pow2_epochs=True)
+        return _run_epochs_chunk(params, fs, lay)
+
+    return run
+
+
 def _pad_blocks(arrays: dict, n: int) -> dict:
     out = {}
     for k, a in arrays.items():
@@ -296,10 +358,15 @@ def run_filter(
         bar = tqdm(
             total=n_blocks, desc=f"{ftype} {log.source}", unit="epoch", leave=False, disable=None
         )
+    epochs = ftype == "eskf" and cfg.filter.eskf_engine == "epochs" and core.flush is not nav._identity
+    run_epochs = _epoch_runner(cfg, params, arrays, C) if epochs else None
     for s in range(0, n_blocks, C):
         chunk = {k: a[s : s + C] for k, a in arrays.items()}
         m = chunk["dt"].shape[0]
-        out = _run_chunk(core, params, fs, _pad_blocks(chunk, C))
+        if run_epochs is not None:
+            out = run_epochs(fs, chunk)
+        else:
+            out = _run_chunk(core, params, fs, _pad_blocks(chunk, C))
         fs = jax.tree_util.tree_map(lambda a: a[m - 1], out.states)
         states.append(jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out.states))
         diags.append(jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out.diag))
@@ -336,6 +403,8 @@ def _solution(log, cfg, prep, params, fs_last, st, dg, ftype, seconds) -> NavSol
         names = [names[0], "gnss_heading"]
         topics = [topics[0], f"{topics[0]} + {topics[1]}"]
         dofs = [3, 1]
+    if prep.yaw_stream:
+        names, topics, dofs = names + ["imu_yaw"], topics + [f"{log.imu.topic} (orientation)"], dofs + [1]
     sensors = {}
     stamp_slots = tl.slot_stamp_ns
     for j, name in enumerate(names):

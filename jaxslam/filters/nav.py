@@ -9,7 +9,9 @@ grows with the number of blocks (output epochs), not with the number of IMU step
 GNSS per event (sequential updates; exact for independent antenna noises):
 * mode "positions": each available antenna's position through its lever arm (eq. 6, 3-D each);
 * mode "position_heading": the primary position, then the baseline heading
-  ``atan2(dE, dN)`` of the two antenna fixes (eq. 6 second row) when both are present.
+  ``atan2(dE, dN)`` of the two antenna fixes (eq. 6 second row) when both are present;
+* AHRS yaw aiding (``yaw_aiding``): the timeline's last stream, a yaw measurement of the body x
+  axis (``y[0]``, rad), 1 dof, after the GNSS updates of the event.
 """
 
 from __future__ import annotations
@@ -50,6 +52,10 @@ class NavFilterParams(eqx.Module):
     gate_heading: Float[Array, ""]  # chi-square threshold, 1 dof
     mode: str = eqx.field(static=True, default="positions")
     use_message_covariance: bool = eqx.field(static=True, default=False)
+    # AHRS yaw aiding: the timeline's last stream carries yaw measurements (y[0], rad) with
+    # 1-sigma ``sigma_yaw_aid`` (rad), gated with ``gate_heading``
+    yaw_aiding: bool = eqx.field(static=True, default=False)
+    sigma_yaw_aid: Float[Array, ""] = eqx.field(default_factory=lambda: jnp.asarray(1.0))
 
 
 def _identity(fs, params=None):
@@ -105,9 +111,11 @@ def _cond_update(core, p_ins, fs, h, y, R, available, gate, residual=None):
 
 
 def _slot_step(core: FilterCore, p: NavFilterParams, n_ant: int):
+    n_gnss = n_ant - 1 if p.yaw_aiding else n_ant
+
     def updates(fs: FilterState, s: dict) -> tuple[FilterState, tuple[UpdateResult, ...]]:
         diags = []
-        n_pos = 1 if p.mode == "position_heading" else n_ant
+        n_pos = 1 if p.mode == "position_heading" else n_gnss
         for a in range(n_pos):
             lever = p.gnss.lever_arm_frd[a]
 
@@ -131,6 +139,19 @@ def _slot_step(core: FilterCore, p: NavFilterParams, n_ant: int):
                 psi,
                 R,
                 both,
+                p.gate_heading,
+                residual=lambda y, yh: gnss_model.wrap_angle(y - yh),
+            )
+            diags.append(d)
+        if p.yaw_aiding:  # yaw of the body x axis (ZYX yaw) from the AHRS orientation
+            fs, d = _cond_update(
+                core,
+                p.ins,
+                fs,
+                lambda x: gnss_model.baseline_heading(x, jnp.array([1.0, 0.0, 0.0]))[None],
+                s["y"][-1][:1],
+                (p.sigma_yaw_aid**2)[None, None],
+                s["has"][-1],
                 p.gate_heading,
                 residual=lambda y, yh: gnss_model.wrap_angle(y - yh),
             )
@@ -242,8 +263,11 @@ def run(
     n_ant = arrays["y"].shape[2]
     use_cov = params.use_message_covariance
     step = _slot_step(core, params, n_ant)
-    dims = (3,) * (1 if params.mode == "position_heading" else n_ant)
+    n_gnss = n_ant - 1 if params.yaw_aiding else n_ant
+    dims = (3,) * (1 if params.mode == "position_heading" else n_gnss)
     if params.mode == "position_heading":
+        dims = dims + (1,)
+    if params.yaw_aiding:
         dims = dims + (1,)
 
     def slot(fs, row):

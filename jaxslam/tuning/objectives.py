@@ -113,6 +113,8 @@ def mission_data(log: MissionLog, cfg: Config, core: nav.FilterCore) -> MissionD
         dofs, streams = (3, 1), (prep.roles[0], "gnss_heading")
     else:
         dofs, streams = (3,) * len(prep.roles), tuple(prep.roles)
+    if prep.yaw_stream:  # AHRS yaw aiding: the last stream (jaxslam.filters.nav)
+        dofs, streams = dofs + (1,), streams + ("imu_yaw",)
     return MissionData(
         arrays=arrays,
         params=params,
