@@ -30,3 +30,18 @@ def require_file(path: Path) -> Path:
             pytest.fail(f"reference file {path} is missing")
         pytest.skip(f"reference file {path} not present")
     return path
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_compilation_cache():
+    """Every test leaves JAX's persistent compilation cache as it found it (off): a test that
+    switched it on for the rest of its worker process would make later, unrelated tests write
+    their executables into a temporary folder (and hit JAX's rare serialisation crashes)."""
+    yield
+    leaked = jax.config.jax_compilation_cache_dir
+    if leaked is not None:
+        from jax._src import compilation_cache as _cc
+
+        jax.config.update("jax_compilation_cache_dir", None)
+        _cc.reset_cache()
+        pytest.fail(f"the test left the JAX compilation cache on ({leaked})")

@@ -35,6 +35,7 @@ while starting, and JAX warns that forking a process with initialised JAX may de
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -88,6 +89,36 @@ def enable_compilation_cache(cache_dir: Optional[os.PathLike | str]) -> None:
     jax.config.update("jax_compilation_cache_dir", os.fspath(cache_dir))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+_CACHE_KEYS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+               "jax_persistent_cache_min_entry_size_bytes")
+
+
+@contextlib.contextmanager
+def compilation_cache(cache_dir: Optional[os.PathLike | str]):
+    """:func:`enable_compilation_cache` for the duration of the block, then the previous settings
+    back and JAX's cache state reset: missions reprocessed *in this process* (one worker) use
+    the cache without every later compilation of the process (the caller's own work, a test
+    suite) being written to that folder."""
+    if cache_dir is None:
+        yield
+        return
+    import jax
+    from jax._src import compilation_cache as _cc  # reset_cache: no public equivalent
+
+    prev = {k: getattr(jax.config, k) for k in _CACHE_KEYS}
+    if prev["jax_compilation_cache_dir"] == os.fspath(cache_dir):  # already on (a worker process)
+        yield
+        return
+    _cc.reset_cache()
+    enable_compilation_cache(cache_dir)
+    try:
+        yield
+    finally:
+        for k, v in prev.items():
+            jax.config.update(k, v)
+        _cc.reset_cache()
 
 
 def mission_names(missions: Sequence[os.PathLike | str]) -> list[str]:
@@ -324,19 +355,19 @@ def process_task(task: MissionTask) -> dict:
 
     t0 = time.perf_counter()
     try:
-        enable_compilation_cache(task.cache_dir)
-        summary = reprocess_mission(
-            task.mission,
-            task.out,
-            task.config,
-            config_path=task.config_path,
-            report=task.report,
-            share=task.share,
-            progress=task.progress,
-            mission_label=task.mission,
-            smooth=task.smooth,
-            t_start=t0,
-        )
+        with compilation_cache(task.cache_dir):
+            summary = reprocess_mission(
+                task.mission,
+                task.out,
+                task.config,
+                config_path=task.config_path,
+                report=task.report,
+                share=task.share,
+                progress=task.progress,
+                mission_label=task.mission,
+                smooth=task.smooth,
+                t_start=t0,
+            )
     except Exception as exc:  # noqa: BLE001 - one bad mission must not stop the batch
         return _error_record(task, exc, time.perf_counter() - t0)
     return record_from_summary(task.name, summary, skipped=False)
@@ -530,8 +561,7 @@ def run_batch(
     try:
         if ray is not None:
             _run_ray(tasks, todo, finish, ray, workers)
-        elif workers == 1 or len(todo) <= 1:
-            enable_compilation_cache(cache)
+        elif workers == 1 or len(todo) <= 1:  # in this process: the cache for these missions only
             for i in todo:
                 task = dataclasses.replace(tasks[i], progress=progress)
                 finish(i, process_task(task))

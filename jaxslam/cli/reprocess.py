@@ -143,21 +143,21 @@ def run(args: argparse.Namespace) -> int:
             17, "exists and is not a jaxslam output folder; refusing to replace it", str(out)
         )
 
-    from jaxslam.batch.runner import enable_compilation_cache, reprocess_mission
+    from jaxslam.batch.runner import compilation_cache, reprocess_mission
 
-    if args.cache_dir and not args.no_cache:  # single mission: the cache only when asked for
-        enable_compilation_cache(args.cache_dir)
-    summary = reprocess_mission(
-        mission,
-        out,
-        cfg,
-        config_path=args.config,
-        report=not args.no_report,
-        share=args.share,
-        progress=not (args.quiet or args.json),
-        t_start=t_start,
-        smooth=args.smooth,
-    )
+    # single mission: the compilation cache only when asked for
+    with compilation_cache(args.cache_dir if args.cache_dir and not args.no_cache else None):
+        summary = reprocess_mission(
+            mission,
+            out,
+            cfg,
+            config_path=args.config,
+            report=not args.no_report,
+            share=args.share,
+            progress=not (args.quiet or args.json),
+            t_start=t_start,
+            smooth=args.smooth,
+        )
     parts = []
     for role, s in summary["sensors"].items():
         mean = s.get("mean_nis")
