@@ -45,3 +45,7 @@ def _no_leaked_compilation_cache():
         jax.config.update("jax_compilation_cache_dir", None)
         _cc.reset_cache()
         pytest.fail(f"the test left the JAX compilation cache on ({leaked})")
+    import sys
+
+    if "ray._raylet" in sys.modules:  # ray's native libraries next to jaxlib's: later compiles abort
+        pytest.fail("the test imported ray into the pytest process (run Ray drivers in a subprocess)")

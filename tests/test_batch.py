@@ -166,7 +166,13 @@ def test_two_workers_and_ray_give_identical_estimates(first_batch, missions, tmp
     for name in ("m0", "m1"):
         _assert_same_estimates(out1 / name, out2 / name)
 
-    pytest.importorskip("ray")  # installed through the test extra; skips only without ray
+    # installed through the test extra; skips only without ray. Looked up, not imported: ray's
+    # extension modules (its own grpc / protobuf / abseil) loaded into this process next to
+    # jaxlib's made a later XLA compilation in the same pytest worker abort
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        pytest.skip("ray is not installed")
     # the Ray driver is a fresh process (as on the command line): this pytest process has JAX
     # initialised, and Ray forks helpers while starting
     out3 = tmp_path / "ray"
