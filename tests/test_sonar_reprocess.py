@@ -113,7 +113,15 @@ def test_reprocess_closes_loops_on_sidescan(mission, tmp_path):
     # the fixed-lag smoother: the pings are mapped and detected, no loop is closed, and it says so
     fl = tmp_path / "fixed_lag"
     save_config(dataclasses.replace(CFG, smoother=dataclasses.replace(CFG.smoother, mode="fixed_lag")), tmp_path / "fl.yaml")
-    assert main(["reprocess", str(path), "-c", str(tmp_path / "fl.yaml"), "-o", str(fl), "-q"]) == 0
+    # in a fresh process: in a CI worker that had compiled many programs before, XLA crashed
+    # (segfault / abort inside backend_compile) compiling this run's fixed-lag window in-process;
+    # standalone it runs fine, so the crash is XLA's process state, not this code path
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "jaxslam.cli.main", "reprocess", str(path), "-c", str(tmp_path / "fl.yaml"),
+                        "-o", str(fl), "-q"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
     sf = json.loads((fl / "summary.json").read_text())["sonar"]
     assert sf["loop_closures"] == 0 and sf["loop_closure_status"].startswith("none: fixed-lag")
     assert sf["detections"] >= 15 and (fl / "sonar" / "mosaic.png").is_file() and "error" not in sf
