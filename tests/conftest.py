@@ -6,6 +6,8 @@ from pathlib import Path
 import jax
 import pytest
 
+from jaxslam.batch.jit_memory import release_compiled
+
 jax.config.update("jax_enable_x64", True)
 
 
@@ -38,6 +40,10 @@ def _no_leaked_compilation_cache():
     switched it on for the rest of its worker process would make later, unrelated tests write
     their executables into a temporary folder (and hit JAX's rare serialisation crashes)."""
     yield
+    # compiled executables hold ~3 memory mappings each: a worker that kept them all would cross
+    # vm.max_map_count (65530) ~25 min into the suite and segfault in LLVM's next mmap
+    # (jaxslam.batch.jit_memory); past 40% of the limit the caches are dropped
+    release_compiled()
     leaked = jax.config.jax_compilation_cache_dir
     if leaked is not None:
         from jax._src import compilation_cache as _cc

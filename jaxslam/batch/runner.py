@@ -46,6 +46,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
+from jaxslam.batch.jit_memory import release_compiled
+
 __all__ = [
     "MissionTask",
     "BatchResult",
@@ -370,6 +372,8 @@ def process_task(task: MissionTask) -> dict:
             )
     except Exception as exc:  # noqa: BLE001 - one bad mission must not stop the batch
         return _error_record(task, exc, time.perf_counter() - t0)
+    finally:
+        release_compiled()  # a worker that reprocesses many missions stays under vm.max_map_count
     return record_from_summary(task.name, summary, skipped=False)
 
 

@@ -170,7 +170,7 @@ def run_sonar_mounting(args: argparse.Namespace, cfg) -> int:
         if not f.exists():
             raise FileNotFoundError(2, "file not found", str(f))
     sc = cfg.sonar
-    initial = SonarMounting(np.asarray(sc.lever_arm_frd, np.float64), np.radians(np.asarray(sc.mounting_rpy_deg, np.float64)))
+    initial = SonarMounting.from_degrees(sc.lever_arm_frd, sc.mounting_rpy_deg)
     surveys, counts, origin = [], {}, None
     for k, f in enumerate(files):
         pings, poses, rejected, _, nav_source = load_pings_and_poses(f, cfg, navs[k] if navs else None, origin)

@@ -92,7 +92,7 @@ def make_mosaic(sonar: Path, out: Path, cfg, *, nav=None, resolution_m=None, win
         raise FileExistsError(17, "exists and is not a jaxslam output folder; refusing to replace it", str(out))
     sc = cfg.sonar
     res = float(resolution_m) if resolution_m is not None else float(sc.resolution_m)
-    mounting = SonarMounting(np.asarray(sc.lever_arm_frd, np.float64), np.radians(np.asarray(sc.mounting_rpy_deg, np.float64)))
+    mounting = SonarMounting.from_degrees(sc.lever_arm_frd, sc.mounting_rpy_deg)
     pings, poses, rejected, counts, nav_source = load_pings_and_poses(sonar, cfg, nav)
 
     sw, bottom = swath.process_swaths(pings, res, min_range_m=float(sc.blind_zone_m))

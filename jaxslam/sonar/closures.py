@@ -286,6 +286,7 @@ def observations_from_maps(
     noise=None,
     factor_noise=None,
     kf_stamp_ns: Optional[np.ndarray] = None,
+    swaths=None,
 ) -> MapObservations:
     """Steps 2-4 of the module notes: local maps of ``pings`` at ``poses`` (the dead-reckoned
     ones, with covariance) in ``windows``, object detections, JCBB association across maps, and
@@ -296,11 +297,13 @@ def observations_from_maps(
     (default one); factor_noise: the one behind the observations' ``sigma`` (default: ``noise``),
     e.g. without the layover term when the factor models the layover. kf_stamp_ns: (N,) the
     keyframes' stamps; given, a detection's keyframe is the one nearest in *time* to its crossing
-    ping (keyframes may be denser than pings), else the nearest in ping index."""
+    ping (keyframes may be denser than pings), else the nearest in ping index. swaths: the
+    pings' :class:`jaxslam.sonar.swath.GroundRangeSwaths` when already computed (default:
+    :func:`jaxslam.sonar.swath.process_swaths` at ``resolution_m``)."""
     from jaxslam.sonar import geometry, maps, mosaic, swath
     from jaxslam.sonar import landmarks as lmk
 
-    sw, _ = swath.process_swaths(pings, resolution_m)
+    sw = swaths if swaths is not None else swath.process_swaths(pings, resolution_m)[0]
     layers = maps.build_local_maps(sw, poses, mounting, maps.MapConfig(resolution_m=resolution_m), windows=windows)
     _, per_map, accepted = mosaic.associate_map_detections(layers, detector, noise, prob)
     p_s, R_ns = (np.asarray(a) for a in geometry.transducer_poses(poses.p_ned, poses.R_ned_frd, mounting))

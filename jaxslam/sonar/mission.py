@@ -173,6 +173,7 @@ class SonarStage:
     poses: PingPoses
     summary: dict
     landmark_maps: list = dataclasses.field(default_factory=list)
+    swaths: object = None  # the pings' ground-range swaths (GroundRangeSwaths), computed once
 
 
 def _keyframe_pings(key_stamp: np.ndarray, ping_stamp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -237,7 +238,7 @@ def sonar_stage(
 
     pings = maps.select_pings(pings, inside)
     poses = maps.subset_poses(poses, inside)
-    mounting = SonarMounting(np.asarray(sc.lever_arm_frd, np.float64), np.radians(np.asarray(sc.mounting_rpy_deg, np.float64)))
+    mounting = SonarMounting.from_degrees(sc.lever_arm_frd, sc.mounting_rpy_deg)
     windows, unmapped = pass_windows(poses.R_ned_frd, max_pings)
     summary.update(pings_in_turns=int(unmapped), local_maps=len(windows))
     key_in, key_ping = _keyframe_pings(np.asarray(sol.stamp_ns), pings.stamp_ns)
@@ -250,16 +251,16 @@ def sonar_stage(
     # metres at near range, more than the navigation's cm under GNSS): JCBB gates with an
     # across-track layover sigma for ``sigma_zeta = zeta_prior[1]``; the factors model the
     # layover themselves and get the detector's sigma only
-    bottom = swath.track_bottom(pings)
+    swaths, bottom = swath.process_swaths(pings, res, min_range_m=float(sc.blind_zone_m))
     alt = np.asarray(bottom.altitude_m, np.float64)
     h_med = float(np.median(alt[np.isfinite(alt)])) if np.isfinite(alt).any() else 10.0  # m, no bottom found: a typical altitude
     noise = DetectionNoise(layover_m2=h_med * float(zeta_prior[1]))
     obs = observations_from_maps(pings, poses, mounting, key_ping, X_kf, windows, resolution_m=res, noise=noise,
-                                 factor_noise=DetectionNoise(), kf_stamp_ns=np.asarray(sol.stamp_ns)[key_in]) if windows else None
+                                 factor_noise=DetectionNoise(), kf_stamp_ns=np.asarray(sol.stamp_ns)[key_in], swaths=swaths) if windows else None
     empty = np.zeros((0, 4)), np.zeros((0, 2, 2))
     if obs is None or obs.z.shape[0] == 0:
         summary.update(detections=0, landmarks=0, loop_closures=0, loop_closure_status="none: no detections", seconds=round(time.perf_counter() - t0, 3))
-        return SonarStage(None, *empty, obs, np.zeros(0), pings, poses, summary)
+        return SonarStage(None, *empty, obs, np.zeros(0), pings, poses, summary, swaths=swaths)
     # landmarks seen in at least `min_maps` local maps (the others close no loop)
     ids, inv = np.unique(obs.assoc, return_inverse=True)
     win = np.searchsorted([w[0] for w in windows], obs.ping, side="right") - 1  # local map of each detection
@@ -271,7 +272,7 @@ def sonar_stage(
     if fixed_lag or not use.any():
         why = "none: fixed-lag smoother (loop closures need smoother.mode: batch)" if fixed_lag else "none: no landmark re-observed in another local map"
         summary.update(loop_closures=0, loop_closure_status=why, seconds=round(time.perf_counter() - t0, 3))
-        return SonarStage(None, *empty, obs, np.zeros(0), pings, poses, summary)
+        return SonarStage(None, *empty, obs, np.zeros(0), pings, poses, summary, swaths=swaths)
     sel = np.nonzero(use)[0]
     lm_of = np.unique(inv[sel], return_inverse=True)[1]
     L, Mo = int(lm_of.max()) + 1, sel.size
@@ -329,7 +330,7 @@ def sonar_stage(
         seconds=round(time.perf_counter() - t0, 3),
     )
     lm_maps = [tuple(int(m) for m in np.unique(win[sel][lm_of == k])) for k in range(L)]
-    return SonarStage(corrected, np.asarray(v[LANDMARK4]), lm_cov, obs, sw, pings, poses_c, summary, lm_maps)
+    return SonarStage(corrected, np.asarray(v[LANDMARK4]), lm_cov, obs, sw, pings, poses_c, summary, lm_maps, swaths=swaths)
 
 
 SONAR_DIR = "sonar"
@@ -351,8 +352,8 @@ def write_sonar_outputs(outdir: os.PathLike | str, stage: SonarStage, cfg, windo
     out.mkdir(parents=True, exist_ok=True)
     sc = cfg.sonar
     res = float(sc.resolution_m)
-    mounting = SonarMounting(np.asarray(sc.lever_arm_frd, np.float64), np.radians(np.asarray(sc.mounting_rpy_deg, np.float64)))
-    sw, _ = swath.process_swaths(stage.pings, res, min_range_m=float(sc.blind_zone_m))
+    mounting = SonarMounting.from_degrees(sc.lever_arm_frd, sc.mounting_rpy_deg)
+    sw = stage.swaths if stage.swaths is not None else swath.process_swaths(stage.pings, res, min_range_m=float(sc.blind_zone_m))[0]
     mcfg = maps.MapConfig(resolution_m=res, window_pings=int(window_pings))
     layers = maps.build_local_maps(sw, stage.poses, mounting, mcfg, windows=maps.window_slices(sw.n_pings, mcfg.window_pings, mcfg.overlap))
     summary = dict(stage.summary)

@@ -97,6 +97,11 @@ class SonarMounting:
     lever_arm_frd: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
     rpy_rad: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
 
+    @classmethod
+    def from_degrees(cls, lever_arm_frd, rpy_deg) -> "SonarMounting":
+        """From a config's ``lever_arm_frd`` (3,) m and ``mounting_rpy_deg`` (3,) deg."""
+        return cls(np.asarray(lever_arm_frd, np.float64), np.radians(np.asarray(rpy_deg, np.float64)))
+
 
 @dataclasses.dataclass(frozen=True)
 class PingPoses:
