@@ -16,6 +16,9 @@ What is measured
   ``smoother.mode`` (``--smoother batch|fixed_lag``; default batch, the configuration default;
   fixed_lag is the bounded-memory mode for long missions). The UKF-M is run on the same file in
   the same run as the peer and the ratio printed.
+* **Memory**: peak resident memory of ``jaxslam reprocess`` (ESKF, fixed-lag smoother, every
+  output) in a fresh process for missions of several lengths (``--memory-hours``), with the
+  fitted MB per hour of log: the bounded-memory claim of a 10-hour mission, measured.
 * **Batch**: N copies of one simulated mission (different file names) through
   ``jaxslam.batch.run_batch``, each batch in a fresh driver process: first with 1 worker and an
   empty JAX compilation cache (the cold batch: its first mission compiles and fills the cache),
@@ -134,6 +137,55 @@ def _batch_subprocess(files, outdir: Path, cache: Path, workers: int, force: boo
     return res
 
 
+def peak_memory(mcap: Path, work: Path, smoother: str) -> dict:
+    """``jaxslam reprocess`` of ``mcap`` (ESKF, ``smoother``, every output) in a fresh process;
+    its peak resident memory (``ru_maxrss``) and wall time."""
+    import json
+    import subprocess
+
+    cfg = work / f"mem_{smoother}.yaml"
+    cfg.write_text(f"filter:\n  type: eskf\nsmoother:\n  mode: {smoother}\n")
+    out = work / f"mem_{mcap.stem}_{smoother}"
+    code = (
+        "import json,resource,sys\n"
+        "from jaxslam.cli.main import main\n"
+        f"rc=main(['reprocess',{str(mcap)!r},'-o',{str(out)!r},'-c',{str(cfg)!r},'--share','-q'])\n"
+        "print(json.dumps({'rc':rc,'maxrss_kb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))\n"
+    )
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env=dict(os.environ, JAX_PLATFORMS="cpu"), check=True)
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    if res["rc"] != 0:
+        raise RuntimeError(f"reprocess of {mcap} failed: {r.stderr[-2000:]}")
+    shutil.rmtree(out, ignore_errors=True)
+    return {"seconds": time.perf_counter() - t0, "peak_rss_mb": res["maxrss_kb"] / 1024.0}
+
+
+def memory_scaling(work: Path, hours: list[float], smoother: str) -> list[dict]:
+    """Peak memory of ``jaxslam reprocess`` against mission length: what grows with the log
+    (its samples, held as arrays of the used numbers, and the per-fix outputs) shows as the
+    slope in MB per hour; the working set of the chunked filter and the fixed-lag smoother
+    is the intercept and must not grow."""
+    rows = []
+    for h in hours:
+        mcap = work / f"mem_{h:g}h.mcap"
+        simulate(mcap, h * 3600.0, 60.0 if h * 3600.0 > 600 else 10.0, seed=11)
+        r = peak_memory(mcap, work, smoother)
+        rows.append({"hours": h, "smoother": smoother, "mcap_mb": mcap.stat().st_size / 2**20, **r})
+        mcap.unlink()
+    if len(rows) >= 2:
+        import numpy as np
+
+        x = np.array([r["hours"] for r in rows])
+        y = np.array([r["peak_rss_mb"] for r in rows])
+        slope, icpt = np.polyfit(x, y, 1)
+        for r in rows:
+            r["mb_per_hour_fit"] = float(slope)
+            r["intercept_mb_fit"] = float(icpt)
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--smoke", action="store_true", help="small sizes (CI)")
@@ -141,6 +193,10 @@ def main(argv=None) -> int:
     ap.add_argument("--smoother", choices=("batch", "fixed_lag"), default=None,
                     help="smoother.mode of the end-to-end run (default: batch, the configuration default)")
     ap.add_argument("--no-batch", action="store_true", help="only the end-to-end mission")
+    ap.add_argument("--memory-hours", type=float, nargs="+", metavar="H",
+                    help="peak memory of reprocess (fixed-lag smoother) for missions of these lengths "
+                         "(default: 0.25 0.5 1; smoke: 0.01 0.02)")
+    ap.add_argument("--only-memory", action="store_true", help="only the memory scaling")
     args = ap.parse_args(argv)
     smoother = args.smoother or "batch"
     mission_s, batch_n, batch_s = (30.0, 4, 20.0) if args.smoke else (3600.0, 8, 300.0)
@@ -148,6 +204,18 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     emit({"bench": "reprocess", "smoke": args.smoke, **machine_info()})
     try:
+        hours = args.memory_hours or ([0.01, 0.02] if args.smoke else [0.25, 0.5, 1.0])
+        mrows = memory_scaling(work, hours, "fixed_lag")
+        for r in mrows:
+            emit({"bench": "memory", **r})
+        table(mrows, [("hours", "mission h"), ("mcap_mb", "MCAP MB"), ("peak_rss_mb", "peak RSS MB"),
+                      ("seconds", "wall s")], title="peak memory of `jaxslam reprocess` (ESKF, fixed-lag smoother, all outputs)")
+        if len(mrows) >= 2 and max(hours) >= 0.5:  # shorter: the slope is noise
+            m = mrows[0]
+            print(f"peak RSS ~ {m['intercept_mb_fit']:.0f} MB + {m['mb_per_hour_fit']:.0f} MB per hour of log "
+                  f"(fit; projected 10 h: {m['intercept_mb_fit'] + 10 * m['mb_per_hour_fit']:.0f} MB)")
+        if args.only_memory:
+            return 0
         long = work / "long.mcap"
         sim_s = simulate(long, mission_s, 60.0 if mission_s > 600 else 10.0)
         emit({"bench": "simulate", "duration_s": mission_s, "seconds": sim_s,
