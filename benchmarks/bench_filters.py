@@ -42,6 +42,11 @@ what it would take on an idle machine. Ratios are printed for both.
   of one per IMU sample; its host-side layout (``build_epoch_layout``) is timed separately and
   not included, like ``prepare()`` is not in the bare row. Printed next to ``nav.run`` with the
   ratio of the two (same run).
+* ``ukfm_preint`` rows: the same two paths for the UKF-M with
+  ``filter.ukfm_propagation = "preintegrated"`` (mean at every IMU step, sigma points once per
+  ``covariance_interval_s`` = 50 ms and before every update, through the IMU preintegration;
+  ``jaxslam.filters.nav_ukfm.PreintPending``), with its largest position difference from the
+  per-step UKF-M over the log and the ratios "ukfm steps / preintegrated" (same run).
 * ``run_filter``: ``pipeline.run_filter(log, cfg)`` end to end from an in-memory ``MissionLog``
   (no file reading): GNSS to NED, alignment, timeline, chunked scans, host copies, NavSolution.
   Its "compile" column is first call minus best warm call. Its chunks are padded to a power of
@@ -113,7 +118,10 @@ from _common import CompileCounter, aot_compile, emit, fmt_s, machine_info, tabl
 
 BENCH = "filters"
 HOUR_IMU_STEPS = 3600 * 200
-TARGET_HOUR_S = {"eskf": 3.0, "ukfm": 10.0}
+TARGET_HOUR_S = {"eskf": 3.0, "ukfm": 10.0, "ukfm_preint": 10.0}
+# rows: "ukfm_preint" is the UKF-M with filter.ukfm_propagation = "preintegrated" (sigma points
+# once per covariance_interval_s and before each update, through the IMU preintegration)
+FILTERS = ("eskf", "ukfm", "ukfm_preint")
 TARGET_VS_FILTERPY = 30.0
 PEER_ALPHA, PEER_BETA, PEER_KAPPA = 0.1, 2.0, 0.0
 R_NO_FIX = 1e12  # m^2, dynamax emission covariance on steps without a fix
@@ -230,21 +238,31 @@ def position_rmse(stamp_ns: np.ndarray, p: np.ndarray, truth, t_skip_ns: int) ->
 # ============================================================================================
 # jaxslam
 # ============================================================================================
-def _fs0(pb: Problem, ftype: str):
+def _fs0(pb: Problem, ftype: str, core=None):
     deferred = ftype == "eskf" and pb.cfg.filter.covariance_interval_s > 0.0
-    return pipeline.initial_filter_state(
+    fs = pipeline.initial_filter_state(
         pb.prep,
         jnp.asarray(pb.cfg.imu.initial_accel_bias),
         jnp.asarray(pb.cfg.imu.initial_gyro_bias),
         deferred=deferred,
     )
+    return fs if core is None else core.init(fs)
+
+
+def _filter_cfg(pb: Problem, ftype: str) -> tuple[str, Config]:
+    """(filter type for pipeline, config) of a benchmark row's filter name."""
+    if ftype == "ukfm_preint":
+        f = dataclasses.replace(pb.cfg.filter, ukfm_propagation="preintegrated")
+        return "ukfm", dataclasses.replace(pb.cfg, filter=f)
+    return ftype, pb.cfg
 
 
 def setup_jaxslam(pb: Problem, ftype: str, data_label: str, rounds: int) -> tuple[list[Contender], dict]:
     """Compile and warm the bare scan and run_filter for one filter; returns their contenders
     and what the profile and the peers need (the UKF-M solution starts the peers)."""
-    core = pipeline.make_core(ftype, pb.cfg)
-    fs0 = _fs0(pb, ftype)
+    ptype, cfg = _filter_cfg(pb, ftype)
+    core = pipeline.make_core(ptype, cfg)
+    fs0 = _fs0(pb, ftype, core)
     arrays = jax.device_put(pb.prep.timeline.arrays())
     scan = pipeline._run_chunk  # jax.jit(nav.run(core, params, fs0, arrays, checkpoint=False))
     _, lower_s, compile_s = aot_compile(scan, core, pb.params, fs0, arrays)
@@ -257,9 +275,9 @@ def setup_jaxslam(pb: Problem, ftype: str, data_label: str, rounds: int) -> tupl
         finite=bool(np.all(np.isfinite(np.asarray(out.final.P)))),
     )
     with CompileCounter() as cc_first:
-        _, first_s = wall(pipeline.run_filter, pb.log, pb.cfg, ftype, progress=False)
+        _, first_s = wall(pipeline.run_filter, pb.log, cfg, ptype, progress=False)
     with CompileCounter() as cc_warm:  # this warm call also counts as the first timing round
-        sol, warm_s, warm_cpu = wall_cpu(pipeline.run_filter, pb.log, pb.cfg, ftype, progress=False)
+        sol, warm_s, warm_cpu = wall_cpu(pipeline.run_filter, pb.log, cfg, ptype, progress=False)
     t_skip = int(pb.prep.timeline.t0_ns + SKIP_S * 1e9)
     rmse = position_rmse(sol.stamp_ns, sol.p_ned, pb.log.truth, t_skip)
     bare["pos_rmse_m"] = rmse
@@ -271,7 +289,7 @@ def setup_jaxslam(pb: Problem, ftype: str, data_label: str, rounds: int) -> tupl
     )
     cs = [
         Contender(bare["name"], lambda: scan(core, pb.params, fs0, arrays), n, bare, reps=_reps(n)),
-        Contender(rf["name"], lambda: pipeline.run_filter(pb.log, pb.cfg, ftype, progress=False), n, rf,
+        Contender(rf["name"], lambda: pipeline.run_filter(pb.log, cfg, ptype, progress=False), n, rf,
                   max_rounds=rounds - 1, times=[warm_s], cpu_times=[warm_cpu]),
     ]
     ex = dict(core=core, fs0=fs0, arrays=arrays, sol=sol, scan=scan)
@@ -959,10 +977,17 @@ def main(argv=None) -> int:
 
     # ---- set-up: compile and warm everything (compile times measured here)
     contenders, extras = [], {}
-    for ftype in ("eskf", "ukfm"):
+    for ftype in FILTERS:
         cs, ex = setup_jaxslam(pb, ftype, label, k)
         contenders += cs
         extras[ftype] = ex
+    # the preintegrated UKF-M against the per-step one (same data): largest position difference
+    s_u, s_p = extras["ukfm"]["sol"], extras["ukfm_preint"]["sol"]
+    dmax_pre = float(np.max(np.linalg.norm(s_p.p_ned - s_u.p_ned, axis=1)))
+    for c in contenders:
+        if c.name.startswith("jaxslam.ukfm_preint."):
+            c.row["max_dp_vs_ukfm_m"] = dmax_pre
+    print(f"# ukfm preintegrated vs steps: max |p - p_ukfm| {dmax_pre:.2e} m over the log")
     if not a.no_peers:
         sol = extras["ukfm"]["sol"]
         pd = peer_slice(pb, sol, peer_s)
@@ -981,7 +1006,7 @@ def main(argv=None) -> int:
             r["compile_s"] = max(r["first_call_s"] - r["run_s"], 0.0)
         by[r["name"]] = r
         emit(dict(r, mode=mode), a.json)
-    rows = [by[f"jaxslam.{f}.{p}"] for f in ("eskf", "ukfm") for p in ("nav_run", "nav_epochs", "run_filter")
+    rows = [by[f"jaxslam.{f}.{p}"] for f in FILTERS for p in ("nav_run", "nav_epochs", "run_filter")
             if f"jaxslam.{f}.{p}" in by]
     peers = [by[n] for n in ("jaxslam.ukfm.nav_run_slice", "filterpy.ukf", "dynamax.ukf") if n in by]
 
@@ -992,7 +1017,7 @@ def main(argv=None) -> int:
 
     # ---- hour
     hour_rows = []
-    for ftype in ("eskf", "ukfm"):
+    for ftype in FILTERS:
         for path in ("nav_run", "nav_epochs", "run_filter"):
             if f"jaxslam.{ftype}.{path}" not in by:
                 continue
@@ -1047,6 +1072,8 @@ def main(argv=None) -> int:
     if f"{E}.nav_epochs" in by:
         ratio("eskf nav.run / nav_epochs, bare scans", f"{E}.nav_run", f"{E}.nav_epochs", nan)
     ratio("ukfm / eskf, bare scan", f"{U}.nav_run", f"{E}.nav_run", nan)
+    ratio("ukfm steps / preintegrated, bare scan", f"{U}.nav_run", f"{U}_preint.nav_run", nan)
+    ratio("ukfm steps / preintegrated, run_filter", f"{U}.run_filter", f"{U}_preint.run_filter", nan)
     ratio("ukfm / eskf, run_filter", f"{U}.run_filter", f"{E}.run_filter", nan)
     ratio("run_filter / bare scan, eskf", f"{E}.run_filter", f"{E}.nav_run", nan)
     ratio("run_filter / bare scan, ukfm", f"{U}.run_filter", f"{U}.nav_run", nan)

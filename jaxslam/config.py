@@ -118,6 +118,10 @@ class FilterConfig:
     # ESKF driver: "epochs" (one scan step per GNSS epoch, jaxslam.filters.nav_epochs; needs
     # covariance_interval_s > 0) or "slots" (one per IMU sample, jaxslam.filters.nav); same result
     eskf_engine: str = "epochs"
+    # UKF-M propagation: "steps" (sigma points through every IMU step) or "preintegrated" (the
+    # mean at every step, the sigma points once per covariance_interval_s and before every
+    # update, through the IMU preintegration; jaxslam.filters.nav_ukfm.PreintPending)
+    ukfm_propagation: str = "steps"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -300,6 +304,11 @@ def _validate(cfg: Config) -> Config:
         )
     if cfg.filter.ukf_mean not in ("ukfm", "iterative"):
         raise ConfigError(f"filter.ukf_mean: must be 'ukfm' or 'iterative', got {cfg.filter.ukf_mean!r}")
+    if cfg.filter.ukfm_propagation not in ("steps", "preintegrated"):
+        raise ConfigError(
+            "filter.ukfm_propagation: must be 'steps' or 'preintegrated', "
+            f"got {cfg.filter.ukfm_propagation!r}"
+        )
     if cfg.gnss.mode not in ("positions", "position_heading"):
         raise ConfigError(
             f"gnss.mode: must be 'positions' or 'position_heading', got {cfg.gnss.mode!r}"

@@ -251,19 +251,34 @@ def initial_filter_state(
 
 
 def make_core(filter_type: str, cfg: Config) -> nav.FilterCore:
-    """The filter core by name: "eskf" or "ukfm" (cached, so jit caches are reused)."""
+    """The filter core by name: "eskf" or "ukfm" (cached, so jit caches are reused).
+
+    UKF-M with ``filter.ukfm_propagation = "preintegrated"``: sigma points propagated once per
+    ``filter.covariance_interval_s`` (and before every update) through the IMU preintegration
+    (`jaxslam.filters.nav_ukfm.PreintPending`); needs ``filter.ukf_mean = "ukfm"``
+    (ConfigError otherwise)."""
+    prop = getattr(cfg.filter, "ukfm_propagation", "steps")
+    if filter_type == "ukfm" and prop == "preintegrated" and cfg.filter.ukf_mean != "ukfm":
+        from jaxslam.config import ConfigError
+
+        raise ConfigError(
+            "filter.ukfm_propagation: 'preintegrated' needs filter.ukf_mean 'ukfm', "
+            f"got {cfg.filter.ukf_mean!r}"
+        )
     return _core(
         filter_type,
         tuple(cfg.filter.ukf_alpha),
         cfg.filter.ukf_weights,
         cfg.filter.covariance_interval_s,
         cfg.filter.ukf_mean,
+        prop,
     )
 
 
 @functools.lru_cache(maxsize=None)
 def _core(
-    filter_type: str, alpha: tuple, weights: str, cov_interval: float, mean: str = "ukfm"
+    filter_type: str, alpha: tuple, weights: str, cov_interval: float, mean: str = "ukfm",
+    propagation: str = "steps",
 ) -> nav.FilterCore:
     if filter_type == "eskf":
         from jaxslam.filters import eskf
@@ -279,7 +294,7 @@ def _core(
     if filter_type == "ukfm":
         from jaxslam.filters import nav_ukfm
 
-        return nav_ukfm.make_core(alpha, weights, mean)
+        return nav_ukfm.make_core(alpha, weights, mean, propagation, cov_interval)
     raise ValueError(f"unknown filter {filter_type!r}: choose 'ukfm' or 'eskf'")
 
 
@@ -338,12 +353,12 @@ def run_filter(
     prep = prepare(log, cfg)
     params = nav_params(cfg, prep)
     core = make_core(ftype, cfg)
-    fs = initial_filter_state(
+    fs = core.init(initial_filter_state(
         prep,
         jnp.asarray(cfg.imu.initial_accel_bias),
         jnp.asarray(cfg.imu.initial_gyro_bias),
         deferred=core.flush is not nav._identity,
-    )
+    ))  # core.init: the same pending structure in every chunk (one compilation)
     tl = prep.timeline
     arrays = tl.arrays()
     n_blocks = tl.shape[0]
@@ -377,18 +392,18 @@ def run_filter(
     cat = lambda *xs: np.concatenate(xs)  # noqa: E731
     st = jax.tree_util.tree_map(cat, *states)
     dg = jax.tree_util.tree_map(cat, *diags)
-    return _solution(log, cfg, prep, params, fs, st, dg, ftype, time.perf_counter() - t_start)
+    return _solution(log, cfg, prep, params, fs, st, dg, ftype, time.perf_counter() - t_start, core.init)
 
 
-def _solution(log, cfg, prep, params, fs_last, st, dg, ftype, seconds) -> NavSolution:
+def _solution(log, cfg, prep, params, fs_last, st, dg, ftype, seconds, init=nav._identity) -> NavSolution:
     al = prep.alignment
     tl = prep.timeline
-    fs0 = initial_filter_state(
+    fs0 = init(initial_filter_state(
         prep,
         jnp.asarray(cfg.imu.initial_accel_bias),
         jnp.asarray(cfg.imu.initial_gyro_bias),
         deferred=fs_last.pending is not None,
-    )
+    ))
     first = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], fs0)
     allst = jax.tree_util.tree_map(lambda a, b: np.concatenate([a, b]), first, st)
     stamps = np.concatenate([[tl.t0_ns], tl.block_stamp_ns]).astype(np.int64)

@@ -63,6 +63,7 @@ NON_DEFAULT = {
     "gnss.time_offset_s_sigma": 0.002,
     "filter.covariance_interval_s": 0.02,
     "filter.eskf_engine": "slots",
+    "filter.ukfm_propagation": "preintegrated",
     "output.rate_hz": 5.0,
     "sonar.topic": "/auv/sidescan",
     "sonar.lever_arm_frd": [0.5, 0.0, 0.3],

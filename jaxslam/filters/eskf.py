@@ -90,7 +90,9 @@ def pending_dynamics(pend: PendingCov, params: ins.InsParams) -> Float[Array, "1
 
 class FilterState(eqx.Module):
     """Nominal state and error covariance (15 x 15, ERROR_STATE order); ``pending`` holds the
-    not yet applied error dynamics in the ESKF's deferred-covariance mode (else None)."""
+    not yet applied error dynamics in the ESKF's deferred-covariance mode (:class:`PendingCov`),
+    the IMU preintegration of the preintegrated UKF-M
+    (:class:`jaxslam.filters.nav_ukfm.PreintPending`), else None."""
 
     x: ins.NavState
     P: Float[Array, "15 15"]

@@ -63,14 +63,17 @@ def _identity(fs, params=None):
 
 
 class FilterCore(eqx.Module):
-    """A filter as pure functions (ESKF or UKF-M): ``predict``, ``update`` and
+    """A filter as pure functions (ESKF or UKF-M): ``predict``, ``update``,
     ``flush(state, ins_params)`` (makes ``P`` current; identity unless the core defers
-    covariance propagation)."""
+    covariance propagation) and ``init(state)`` (gives the initial state the ``pending`` record
+    the core needs, e.g. the preintegrated UKF-M's; identity for the others, applied by
+    :func:`run`)."""
 
     predict: Callable = eqx.field(static=True)
     update: Callable = eqx.field(static=True)
     name: str = eqx.field(static=True)
     flush: Callable = eqx.field(static=True, default=_identity)
+    init: Callable = eqx.field(static=True, default=_identity)
 
 
 class RunOutput(eqx.Module):
@@ -281,6 +284,7 @@ def run(
 
     if checkpoint:
         block = jax.checkpoint(block)
+    fs0 = core.init(fs0)
     packed = _pack_inputs(arrays, use_cov)
     final, (states, pdiag) = jax.lax.scan(block, fs0, packed)
     diags = _unpack_diag(pdiag, dims)

@@ -10,6 +10,17 @@ sample, bias noises the bias, with discrete covariances
 ``mean="ukfm"`` the bias noises, which enter f linearly, are added in closed form
 (:func:`propagate_reduced`; equal to the full noise sigma set to rounding, tested to 1e-9).
 
+Preintegrated propagation (``make_core(propagation="preintegrated")``, config
+``filter.ukfm_propagation``): the mean is propagated at every IMU step exactly as the centre
+point above, while the IMU samples are preintegrated relative to the state ``x0`` at the start
+of the interval (:class:`PreintPending`: increments, first-order bias Jacobians, 9x9 noise
+covariance, Earth-rate sums); once per ``covariance_interval_s`` and before every update
+(``FilterCore.flush``, the driver mechanism of the ESKF's deferred covariance) the ``2 * 15``
+state sigma points around ``x0`` are mapped through the increments, the preintegration noise
+and the bias noise are added in closed form, and ``P`` is rebuilt about the propagated mean with
+the same weights (:func:`flush_points`). With a flush every IMU step it is the per-step filter
+(to ~1e-9, tests/test_ukfm_preintegrated.py).
+
 No Cholesky jitter (ukfm's ``TOL = 1e-9`` is added to ``P`` at every step there): on this state
 the bias variances are ~1e-12 (rad/s)^2, so a fixed 1e-9 would dominate the bias random walk and
 make the filter grossly conservative; ``safe_cholesky`` still guards semi-definite input.
@@ -17,7 +28,9 @@ make the filter grossly conservative; ``safe_cholesky`` still guards semi-defini
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
+import numpy as np
 import jax.numpy as jnp
 
 from jaxslam.filters import ukfm
@@ -25,10 +38,16 @@ from jaxslam.filters.eskf import FilterState, UpdateResult
 from jaxslam.filters.gaussian import safe_cholesky, symmetrize
 from jaxslam.kernels._sigma import fused_propagate, sigma_offsets, spread_covariance
 from jaxslam.filters.nav import FilterCore
+from jaxslam.kernels import _ins as _kins
+from jaxslam.lie import _numerics as nm
+from jaxslam.lie import so3
 from jaxslam.models import ins
 from jaxslam.models.discretize import discrete_gauss_markov_var
 
-__all__ = ["make_core", "process_noise_cov", "propagate_reduced"]
+__all__ = [
+    "make_core", "process_noise_cov", "propagate_reduced", "PreintPending", "init_preint", "preint_step",
+    "flush_points",
+]
 
 
 def process_noise_cov(noise: ins.ImuNoise, dt) -> jnp.ndarray:
@@ -91,12 +110,20 @@ def make_core(
     alpha: tuple[float, float, float] = (1e-3, 1e-3, 1e-3),
     weights: str = "unscented",
     mean: str = "ukfm",
+    propagation: str = "steps",
+    interval_s: float = 0.05,
 ) -> FilterCore:
     """UKF-M filter core for :func:`jaxslam.filters.nav.run`.
 
     alpha: sigma spreads (state, noise, update) of Brossard et al.'s weights; weights:
     "unscented" or "symmetric" (thesis 5.6.7); mean: "ukfm" (propagated centre) or "iterative"
-    (manifold mean of the sigma points, 5.6.6)."""
+    (manifold mean of the sigma points, 5.6.6).
+
+    propagation: "steps" (sigma points through every IMU step) or "preintegrated": the mean is
+    propagated at every IMU step and the IMU preintegrated (:class:`PreintPending`); the sigma
+    points are propagated once per ``interval_s`` and before every update (``FilterCore.flush``,
+    :func:`flush_points`), as the ESKF's deferred covariance. Needs ``mean="ukfm"``; the state
+    must carry a :class:`PreintPending` (``FilterCore.init``, applied by ``nav.run``)."""
     if weights == "unscented":
         w_state = ukfm.SigmaWeights.from_alpha(ins.ERROR_DIM, alpha[0])
         w_noise = ukfm.SigmaWeights.from_alpha(ins.NOISE_DIM, alpha[1])
@@ -130,13 +157,18 @@ def make_core(
 
         return jax.lax.cond(dt > 0.0, do, lambda fs: fs, fs)
 
+    if propagation not in ("steps", "preintegrated"):
+        raise ValueError(f"unknown propagation {propagation!r}: 'steps' or 'preintegrated'")
+    if propagation == "preintegrated" and mean != "ukfm":
+        raise ValueError("propagation 'preintegrated' needs mean 'ukfm'")
+
     def update(fs: FilterState, h, y, R, *, available=True, gate=jnp.inf, residual=None):
         x, P, d = ukfm.ukfm_update(
             h, _phi, _phi_inv, fs.x, fs.P, y, R, w_update=w_update, gate_chi2=gate, y_minus=residual,
             tol=0.0,
         )
         acc = jnp.logical_and(available, d.accepted)
-        new = FilterState(x=x, P=P)
+        new = FilterState(x=x, P=P, pending=fs.pending)
         out = jax.tree_util.tree_map(lambda a, b: jnp.where(acc, a, b), new, fs)
         return out, UpdateResult(
             innovation=d.nu,
@@ -147,4 +179,276 @@ def make_core(
             attempted=jnp.asarray(available),
         )
 
+    if propagation == "preintegrated":
+        p_predict, p_flush = make_preint_functions(w_state, float(interval_s))
+
+        def p_update(fs, h, y, R, **kw):
+            # on a flushed state (nav.run flushes before every update: ``pending.T = 0``); the
+            # next interval starts at the updated state
+            fs, d = update(fs, h, y, R, **kw)
+            return FilterState(x=fs.x, P=fs.P, pending=PreintPending.start(fs.x)), d
+
+        return FilterCore(predict=p_predict, update=p_update, name="ukfm", flush=p_flush, init=init_preint)
     return FilterCore(predict=predict, update=update, name="ukfm")
+
+
+# ================================================================================================
+# Preintegrated propagation (``filter.ukfm_propagation = "preintegrated"``)
+# ================================================================================================
+class PreintPending(eqx.Module):
+    """IMU preintegration since the last covariance flush (``FilterState.pending`` of the
+    preintegrated UKF-M; the ESKF's :class:`~jaxslam.filters.eskf.PendingCov` plays that role
+    there).
+
+    All relative to the state ``x0`` at the start of the interval (``T`` seconds ago), with the
+    IMU samples corrected by the *mean* biases of each step (which decay by ``exp(-dt / tau)``
+    as in :func:`jaxslam.models.ins.propagate`):
+
+    * ``dR, dV, dP``: the increments in the body frame of ``x0``, integrated with the INS step's
+      own closed forms (``dR+ = dR Exp(phi)``, ``dV+ = dV + dR J_l(phi) f dt``,
+      ``dP+ = dP + dV dt + dR Gamma_2(phi) f dt^2``), so that without Earth rotation
+      ``R = R0 dR``, ``v = v0 + g T + R0 dV``, ``p = p0 + v0 T + g T^2/2 + R0 dP`` reproduce the
+      step-by-step mean exactly (to rounding);
+    * the increment error ``e = [e_P, e_V, e_theta]``: ``dP + e_P``, ``dV + e_V`` (additive) and
+      ``Exp(e_theta) dR`` (left, in the body frame of ``x0``; then the NED attitude error of the
+      propagated state is ``R0 e_theta``);
+    * ``Jb`` (9, 6): ``d e / d [d_ba, d_bg]`` for a bias error at ``x0`` (Forster et al. 2017
+      first-order bias correction, in this chart; the decay of the bias error over the
+      interval included);
+    * ``Sig`` (9, 9): covariance of ``e`` from the sample white noise (``s^2 / dt`` per step, as
+      :func:`process_noise_cov`), propagated with the same per-step linearisation (the 9x9
+      preintegrated-measurement covariance). The bias Gauss-Markov noise is added in closed form
+      at the flush (``var_GM(T)`` on the bias block); its effect on ``e`` inside the interval
+      (relative order ``(s_rw / s_a)^2 T^2 / 3``, ~1e-7 at 50 ms) is left out;
+    * ``Vw, Pw, a2``: sums for the first-order Earth-rate (Coriolis and frame-rotation) terms
+      (see :func:`flush_points`).
+
+    Stored as one flat vector ``data`` (fields by the properties below): ``nav.run`` flattens the
+    filter state at every slot, and one leaf instead of fourteen saves that many copies.
+    """
+
+    data: jnp.ndarray
+
+    _LAYOUT = (("R0", (3, 3)), ("v0", (3,)), ("p0", (3,)), ("ba0", (3,)), ("bg0", (3,)),
+               ("dR", (3, 3)), ("dV", (3,)), ("dP", (3,)), ("T", ()), ("Jb", (9, 6)),
+               ("Sig", (9, 9)), ("Vw", (3,)), ("Pw", (3,)), ("a2", ()))
+
+    @classmethod
+    def pack(cls, **fields) -> "PreintPending":
+        return cls(jnp.concatenate([jnp.reshape(fields[k], (-1,)) for k, _ in cls._LAYOUT]))
+
+    def _get(self, name):
+        i = 0
+        for k, shape in self._LAYOUT:
+            n = int(np.prod(shape, dtype=int))
+            if k == name:
+                return self.data[..., i : i + n].reshape(self.data.shape[:-1] + shape)
+            i += n
+        raise KeyError(name)
+
+    x0 = property(lambda self: ins.NavState(
+        R=self._get("R0"), v=self._get("v0"), p=self._get("p0"), ba=self._get("ba0"), bg=self._get("bg0")))
+    dR = property(lambda self: self._get("dR"))
+    dV = property(lambda self: self._get("dV"))
+    dP = property(lambda self: self._get("dP"))
+    T = property(lambda self: self._get("T"))
+    Jb = property(lambda self: self._get("Jb"))
+    Sig = property(lambda self: self._get("Sig"))
+    Vw = property(lambda self: self._get("Vw"))
+    Pw = property(lambda self: self._get("Pw"))
+    a2 = property(lambda self: self._get("a2"))
+
+    @classmethod
+    def make(cls, x0: ins.NavState, dR, dV, dP, T, Jb, Sig, Vw, Pw, a2) -> "PreintPending":
+        return cls.pack(R0=x0.R, v0=x0.v, p0=x0.p, ba0=x0.ba, bg0=x0.bg, dR=dR, dV=dV, dP=dP, T=T,
+                        Jb=Jb, Sig=Sig, Vw=Vw, Pw=Pw, a2=a2)
+
+    @staticmethod
+    def start(x: ins.NavState) -> "PreintPending":
+        dtype = x.v.dtype
+        z3 = jnp.zeros(3, dtype)
+        return PreintPending.make(
+            x0=x, dR=jnp.eye(3, dtype=dtype), dV=z3, dP=z3, T=jnp.zeros((), dtype),
+            Jb=jnp.zeros((9, 6), dtype), Sig=jnp.zeros((9, 9), dtype), Vw=z3, Pw=z3,
+            a2=jnp.zeros((), dtype),
+        )
+
+
+def init_preint(fs: FilterState, params=None) -> FilterState:
+    """Give ``fs`` an (empty) :class:`PreintPending` (idempotent; any other ``pending``, e.g. the
+    ESKF's ``PendingCov`` that ``pipeline.initial_filter_state(deferred=True)`` builds, or None,
+    is replaced)."""
+    if isinstance(fs.pending, PreintPending):
+        return fs
+    return FilterState(x=fs.x, P=fs.P, pending=PreintPending.start(fs.x))
+
+
+def _dcoef(s, c):
+    """``d k(t^2) / d phi = 2 phi k'(s)`` factor ``2 k'(s)`` of the series ``k = sum c_n s^n``."""
+    return 2.0 * (c[1] + 2.0 * c[2] * s + 3.0 * c[3] * s * s)
+
+
+def step_jacobians(f, om, dt):
+    """One INS step's increments and their derivatives (body frame, identity start, no gravity)::
+
+        u = J_l(phi) f dt,  q = Gamma_2(phi) f dt^2,  E = Exp(phi),  phi = om dt
+
+    returns ``(u, q, E, U_f, U_w, Q_f, Q_w)`` with ``U_f = du/df`` etc. (exact in
+    ``f``; in ``om`` the derivatives of the rotation coefficients use their series, exact to
+    ~1e-8 relative for ``|phi| < 0.1`` rad, i.e. any IMU rate above ~20 Hz at 2 rad/s)."""
+    phi = om * dt
+    th2, a, b, c, d = _kins.rot_coeffs(phi)
+    W = so3.hat(phi)
+    W2 = W @ W
+    I3 = jnp.eye(3, dtype=f.dtype)
+    G1 = I3 + b * W + c * W2  # J_l(phi)
+    G2 = 0.5 * I3 + c * W + d * W2  # Gamma_2(phi)
+    pf = jnp.cross(phi, f)
+    ppf = jnp.cross(phi, pf)
+    Fx = so3.hat(f)
+    PFx = so3.hat(pf)
+    dpp = -PFx - W @ Fx  # d (phi x (phi x f)) / d phi
+    db = _dcoef(th2, nm.COSC)
+    dc = _dcoef(th2, nm.SINC3)
+    dd = _dcoef(th2, nm.Q2)
+    D1 = -b * Fx + db * jnp.outer(pf, phi) + c * dpp + dc * jnp.outer(ppf, phi)  # d(G1 f)/d phi
+    D2 = -c * Fx + dc * jnp.outer(pf, phi) + d * dpp + dd * jnp.outer(ppf, phi)  # d(G2 f)/d phi
+    u = (f + b * pf + c * ppf) * dt
+    q = (0.5 * f + c * pf + d * ppf) * (dt * dt)
+    E = I3 + a * W + b * W2
+    return u, q, E, G1 * dt, D1 * (dt * dt), G2 * (dt * dt), D2 * (dt * dt * dt)
+
+
+def preint_step(pend: PreintPending, x: ins.NavState, gyro, accel, dt, params: ins.InsParams) -> PreintPending:
+    """One IMU sample into the preintegration (``x``: the mean at the start of the step, whose
+    biases correct the sample). Pure; ``dt = 0`` is an exact no-op.
+
+    Error recursion (chart of :class:`PreintPending`, sample error ``-(n + d_b)``)::
+
+        e_P+ = e_P + dt e_V - [dR q]x e_theta - dR (Q_f d_f + Q_w d_w)
+        e_V+ = e_V - [dR u]x e_theta - dR (U_f d_f + U_w d_w)
+        e_theta+ = e_theta - dR J_l(phi) dt d_w      (Exp(phi + d_w dt) = Exp(J_l(phi) d_w dt) Exp(phi))
+
+    (``U_f = J_l(phi) dt``, so the gyro column of ``e_theta`` is ``dR U_f``.)
+    """
+    n = params.noise
+    f = accel - x.ba
+    om = gyro - x.bg
+    u, q, E, Uf, Uw, Qf, Qw = step_jacobians(f, om, dt)
+    dR, dV, dP, tp = pend.dR, pend.dV, pend.dP, pend.T
+    # every product with dR in one dot: [Q_f, Q_w, U_f, U_w, E, q, u]
+    RX = dR @ jnp.concatenate([Qf, Qw, Uf, Uw, E, q[:, None], u[:, None]], axis=1)  # (3, 17)
+    RG, dR_new, Rq, Ru = RX[:, :12], RX[:, 12:15], RX[:, 15], RX[:, 16]
+    Z = jnp.zeros((3, 3), f.dtype)
+    I3 = jnp.eye(3, dtype=f.dtype)
+    # input of the sample error [d_f, d_w] = -[n_a + d_ba, n_g + d_bg] (theta row: dR U_f)
+    G = -jnp.concatenate([RG[:, 0:6], RG[:, 6:12], jnp.concatenate([Z, RG[:, 6:9]], 1)], 0)  # (9, 6)
+    A = jnp.concatenate(
+        [jnp.concatenate([I3, dt * I3, -so3.hat(Rq)], 1), jnp.concatenate([Z, I3, -so3.hat(Ru)], 1),
+         jnp.concatenate([Z, Z, I3], 1)], 0,
+    )  # (9, 9)
+    # dt = 0 (padding slot): G = 0 and the step is an exact no-op
+    qs = jnp.repeat(jnp.stack([n.accel_nd**2, n.gyro_nd**2]) / jnp.where(dt > 0.0, dt, 1.0), 3)
+    # bias error of the step: the one at x0 decayed over the time since the interval start
+    cb = jnp.repeat(jnp.exp(-jnp.stack([n.inv_tau_a, n.inv_tau_g]) * tp), 3)
+    AS = A @ jnp.concatenate([pend.Sig, pend.Jb], 1)
+    Sig = symmetrize(AS[:, :9] @ A.T + (G * qs) @ G.T)
+    Jb = AS[:, 9:] + G * cb
+    tm = tp + 0.5 * dt
+    vmid = dV + 0.5 * Ru
+    return PreintPending.make(
+        x0=pend.x0,
+        dR=dR_new,
+        dV=dV + Ru,
+        dP=dP + dV * dt + Rq,
+        T=tp + dt,
+        Jb=Jb,
+        Sig=Sig,
+        Vw=pend.Vw + tm * Ru + 2.0 * vmid * dt,
+        Pw=pend.Pw + pend.Vw * dt + tm * Rq + vmid * dt * dt,
+        a2=pend.a2 + tp * tp * dt + tm * dt * dt,
+    )
+
+
+def flush_points(pend: PreintPending, P, params: ins.InsParams, w_state):
+    """``(x_c, P+)``: the UKF-M propagation of ``(x0, P)`` over the preintegrated interval.
+
+    State sigma points ``x_j = x0 (+) xi_j`` (``2 * 15``, same offsets and weights as the
+    per-step propagation) are each mapped through the increments with their own ``R, v, p`` and
+    their bias error ``d_b`` by first-order correction
+    (``dP + Jb_P d_b``, ``dV + Jb_V d_b``, ``Exp(Jb_theta d_b) dR``)::
+
+        R+ = Exp(-w T) R dR
+        v+ = v + g T + R dV - [w]x (R Vw + 2 v T + g T^2)
+        p+ = p + v T + g T^2 / 2 + R dP - [w]x (R Pw + v T^2 + g a2)
+        b+ = exp(-T / tau) b
+
+    (``w`` the Earth rate in NED: the frame rotation and the Coriolis term of the INS step to
+    first order in ``w``, exact in ``w = 0``; the neglected terms are of order ``(|w| T)^2``,
+    ~1e-11 relative at 50 ms. The bias correction and the noise ignore the Earth rate's coupling
+    to the bias and noise errors, relative order ``|w| T``, ~4e-6 at 50 ms.)
+    The preintegration noise enters in closed form: at the centre the map from the increment
+    error to the left NED error is linear, ``blockdiag(R0, R0, R0)``, so noise sigma points on
+    the increments would give exactly ``M Sig M^T``; the bias Gauss-Markov noise is
+    ``var_GM(T)`` on the bias block (exact for the bias marginal)."""
+    x0, T = pend.x0, pend.T
+    n = params.noise
+    g, w = params.gravity_ned, params.earth_rate_ned
+    xis = sigma_offsets(safe_cholesky(P), w_state.scale)
+    xi_all = jnp.concatenate([jnp.zeros((1, P.shape[0]), P.dtype), xis], axis=0)
+    Om = _kins._small_exp(-w * T)
+    ca, cg = jnp.exp(-n.inv_tau_a * T), jnp.exp(-n.inv_tau_g * T)
+
+    def point(xi):
+        xr = ins.retract(x0, xi)
+        c = pend.Jb @ xi[9:15]
+        dP = pend.dP + c[0:3]
+        dV = pend.dV + c[3:6]
+        dR = _kins.so3_exp(c[6:9]) @ pend.dR
+        R, v, p = xr.R, xr.v, xr.p
+        R_new = Om @ R @ dR
+        v_new = v + g * T + R @ dV - jnp.cross(w, R @ pend.Vw + 2.0 * T * v + (T * T) * g)
+        p_new = p + v * T + 0.5 * T * T * g + R @ dP - jnp.cross(w, R @ pend.Pw + (T * T) * v + pend.a2 * g)
+        return ins.NavState(R=R_new, v=v_new, p=p_new, ba=ca * xr.ba, bg=cg * xr.bg)
+
+    pts = jax.vmap(point)(xi_all)
+    x_c = jax.tree_util.tree_map(lambda a: a[0], pts)
+    rest = jax.tree_util.tree_map(lambda a: a[1:], pts)
+    E = jax.vmap(lambda y: ins.local(x_c, y))(rest)
+    e0 = jnp.zeros(P.shape[0], P.dtype)
+    P_state = spread_covariance(e0, E, w_state.wm0, w_state.wmj, w_state.wc0, w_state.wcj)
+    M = jax.scipy.linalg.block_diag(x0.R, x0.R, x0.R)
+    qb = jnp.repeat(
+        jnp.stack([
+            discrete_gauss_markov_var(n.accel_rw, n.inv_tau_a, T),
+            discrete_gauss_markov_var(n.gyro_rw, n.inv_tau_g, T),
+        ]),
+        3,
+    )
+    P_noise = jax.scipy.linalg.block_diag(M @ pend.Sig @ M.T, jnp.diag(qb))
+    return x_c, symmetrize(P_state + P_noise)
+
+
+def make_preint_functions(w_state, interval_s: float):
+    """``(predict, flush)`` of the preintegrated UKF-M core (see :func:`make_core`); the
+    core's ``update`` must be applied to a flushed state and start a new interval at the
+    updated state (:func:`make_core` wraps it so)."""
+
+    def flush(fs: FilterState, params: ins.InsParams) -> FilterState:
+        pend = fs.pending
+
+        def do(fs):
+            _, P = flush_points(pend, fs.P, params, w_state)
+            return FilterState(x=fs.x, P=P, pending=PreintPending.start(fs.x))
+
+        return jax.lax.cond(pend.T > 0.0, do, lambda f: f, fs)
+
+    def predict(fs: FilterState, gyro, accel, dt, params: ins.InsParams) -> FilterState:
+        # the interval starts at pending.x0 (set by init, flush and update); dt = 0 (padding
+        # slots) is an exact no-op of both steps, as in the ESKF's predict_deferred
+        pend = preint_step(fs.pending, fs.x, gyro, accel, dt, params)
+        x = ins.propagate(fs.x, gyro, accel, dt, params)
+        fs = FilterState(x=x, P=fs.P, pending=pend)
+        return jax.lax.cond(pend.T >= interval_s, lambda f: flush(f, params), lambda f: f, fs)
+
+    return predict, flush
