@@ -3,10 +3,32 @@
 import os
 from pathlib import Path
 
-import jax
-import pytest
 
-from jaxslam.batch.jit_memory import release_compiled
+def _pin_xdist_worker() -> None:
+    """Pin each pytest-xdist worker to one CPU of its own, before JAX creates its CPU client.
+
+    jaxlib 0.10.2's batched LAPACK kernels (e.g. ``lapack_dtrsm_ffi`` of a vmapped triangular
+    solve) split their batch over XLA's intra-op thread pool and block until the pieces are done;
+    when the thunk executor runs two such kernels at once on a pool of two threads (a 2-core
+    machine), both threads wait for work that no thread is left to run and the process hangs
+    for ever at 0% CPU (seen in CI in test_tuning's gradient test; reproduced standalone by four
+    independent vmapped ``solve_triangular`` in one jit; ``--xla_cpu_multi_thread_eigen=false``
+    does not help). A worker that sees one CPU gets a pool of one, where the kernels run inline:
+    no hang, and with one worker per core the suite loses no throughput."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    if not worker.startswith("gw") or not hasattr(os, "sched_setaffinity"):
+        return
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) > 1:
+        os.sched_setaffinity(0, {cpus[int(worker[2:]) % len(cpus)]})
+
+
+_pin_xdist_worker()
+
+import jax  # noqa: E402  (after the pinning: the CPU client sizes its thread pool from it)
+import pytest  # noqa: E402
+
+from jaxslam.batch.jit_memory import release_compiled  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
