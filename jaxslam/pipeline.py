@@ -257,7 +257,7 @@ def make_core(filter_type: str, cfg: Config) -> nav.FilterCore:
     ``filter.covariance_interval_s`` (and before every update) through the IMU preintegration
     (`jaxslam.filters.nav_ukfm.PreintPending`); needs ``filter.ukf_mean = "ukfm"``
     (ConfigError otherwise)."""
-    prop = getattr(cfg.filter, "ukfm_propagation", "steps")
+    prop = cfg.filter.ukfm_propagation
     if filter_type == "ukfm" and prop == "preintegrated" and cfg.filter.ukf_mean != "ukfm":
         from jaxslam.config import ConfigError
 
@@ -353,12 +353,13 @@ def run_filter(
     prep = prepare(log, cfg)
     params = nav_params(cfg, prep)
     core = make_core(ftype, cfg)
-    fs = core.init(initial_filter_state(
+    fs0 = core.init(initial_filter_state(
         prep,
         jnp.asarray(cfg.imu.initial_accel_bias),
         jnp.asarray(cfg.imu.initial_gyro_bias),
         deferred=core.flush is not nav._identity,
     ))  # core.init: the same pending structure in every chunk (one compilation)
+    fs = fs0
     tl = prep.timeline
     arrays = tl.arrays()
     n_blocks = tl.shape[0]
@@ -392,18 +393,13 @@ def run_filter(
     cat = lambda *xs: np.concatenate(xs)  # noqa: E731
     st = jax.tree_util.tree_map(cat, *states)
     dg = jax.tree_util.tree_map(cat, *diags)
-    return _solution(log, cfg, prep, params, fs, st, dg, ftype, time.perf_counter() - t_start, core.init)
+    return _solution(log, cfg, prep, params, fs0, st, dg, ftype, time.perf_counter() - t_start)
 
 
-def _solution(log, cfg, prep, params, fs_last, st, dg, ftype, seconds, init=nav._identity) -> NavSolution:
+def _solution(log, cfg, prep, params, fs0, st, dg, ftype, seconds) -> NavSolution:
+    """The NavSolution of a run from the initial state ``fs0`` and the block-end states ``st``."""
     al = prep.alignment
     tl = prep.timeline
-    fs0 = init(initial_filter_state(
-        prep,
-        jnp.asarray(cfg.imu.initial_accel_bias),
-        jnp.asarray(cfg.imu.initial_gyro_bias),
-        deferred=fs_last.pending is not None,
-    ))
     first = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], fs0)
     allst = jax.tree_util.tree_map(lambda a, b: np.concatenate([a, b]), first, st)
     stamps = np.concatenate([[tl.t0_ns], tl.block_stamp_ns]).astype(np.int64)
