@@ -16,6 +16,9 @@ What is measured
   ``smoother.mode`` (``--smoother batch|fixed_lag``; default batch, the configuration default;
   fixed_lag is the bounded-memory mode for long missions). The UKF-M is run on the same file in
   the same run as the peer and the ratio printed.
+* **Deadlock guard**: the ESKF run again in a child process with ``JAXSLAM_XLA_CPU_POOL=default``
+  (XLA's own intra-op pool instead of :mod:`jaxslam.runtime`'s one-thread pool): the ratio is
+  what the guard costs.
 * **Memory**: peak resident memory of ``jaxslam reprocess`` (ESKF, fixed-lag smoother, every
   output) in a fresh process for missions of several lengths (``--memory-hours``), with the
   fitted MB per hour of log: the bounded-memory claim of a 10-hour mission, measured.
@@ -93,6 +96,33 @@ def mission_end_to_end(mcap: Path, work: Path, filt: str, smoother: str = "batch
         "html_s": warm.get("report_html"),
         "realtime_x": s["duration_s"] / warm["seconds"],
     }
+
+
+def mission_end_to_end_default_pool(mcap: Path, work: Path, smoother: str, timeout_s: float) -> dict:
+    """:func:`mission_end_to_end` (ESKF) in a child process with ``JAXSLAM_XLA_CPU_POOL=default``:
+    XLA's own multi-thread intra-op pool instead of jaxslam.runtime's one-thread pool, to show
+    what the deadlock guard costs. The child is killed after ``timeout_s`` (it may deadlock:
+    that is what the guard is for) and the row then says so."""
+    import json
+    import subprocess
+
+    code = (
+        "import json,sys\n"
+        f"sys.path.insert(0,{os.path.dirname(os.path.abspath(__file__))!r})\n"
+        "from pathlib import Path\n"
+        "import bench_reprocess as b\n"
+        f"print(json.dumps(b.mission_end_to_end(Path({str(mcap)!r}),Path({str(work / 'default_pool')!r}),'eskf',{smoother!r})))\n"
+    )
+    env = dict(os.environ, JAXSLAM_XLA_CPU_POOL="default")
+    try:
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                           timeout=timeout_s, check=True)
+    except subprocess.TimeoutExpired:
+        return {"filter": "eskf (XLA default pool)", "smoother": smoother, "hung": True}
+    row = json.loads(r.stdout.strip().splitlines()[-1])
+    row["filter"] = "eskf (XLA default pool)"
+    row["hung"] = False
+    return row
 
 
 def batch(mcap: Path, work: Path, n: int) -> list[dict]:
@@ -221,6 +251,7 @@ def main(argv=None) -> int:
         emit({"bench": "simulate", "duration_s": mission_s, "seconds": sim_s,
               "mcap_bytes": long.stat().st_size})
         rows = [mission_end_to_end(long, work, f, smoother) for f in ("eskf", "ukfm")]
+        rows.append(mission_end_to_end_default_pool(long, work, smoother, 300.0 if args.smoke else 1800.0))
         for r in rows:
             emit({"bench": "mission_end_to_end", **r})
         table(rows, [("filter", "filter"), ("duration_s", "mission s"), ("first_s", "first s"),
@@ -230,6 +261,12 @@ def main(argv=None) -> int:
                      ("xla_compiles_warm", "compiles warm")],
               title=f"one mission end to end (read, filter, {smoother} smoother, outputs)")
         print(f"ukfm / eskf warm time: {rows[1]['warm_s'] / rows[0]['warm_s']:.2f}")
+        if rows[2]["hung"]:
+            print("eskf with XLA's default intra-op pool: killed after the timeout (deadlocked?)")
+        else:
+            print(f"eskf warm time, jaxslam.runtime one-thread XLA pool / XLA default pool: "
+                  f"{rows[0]['warm_s'] / rows[2]['warm_s']:.2f} (cost of the deadlock guard; first run "
+                  f"{rows[0]['first_s'] / rows[2]['first_s']:.2f})")
         if args.no_batch:
             return 0
 

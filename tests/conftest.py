@@ -14,7 +14,10 @@ def _pin_xdist_worker() -> None:
     for ever at 0% CPU (seen in CI in test_tuning's gradient test; reproduced standalone by four
     independent vmapped ``solve_triangular`` in one jit; ``--xla_cpu_multi_thread_eigen=false``
     does not help). A worker that sees one CPU gets a pool of one, where the kernels run inline:
-    no hang, and with one worker per core the suite loses no throughput."""
+    no hang, and with one worker per core the suite loses no throughput. ``import jaxslam``
+    guards the same way without pinning the process (:mod:`jaxslam.runtime`); the pin stays
+    here because some tests import JAX code before jaxslam, and so that the two workers do not
+    compete for one core."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     if not worker.startswith("gw") or not hasattr(os, "sched_setaffinity"):
         return
