@@ -310,17 +310,22 @@ def _run_epochs_chunk(params, fs0, layout):
     return nav_epochs.run_epochs(params, fs0, layout)
 
 
-def _epoch_runner(cfg: Config, params: nav.NavFilterParams, arrays: dict, C: int):
+def _epoch_runner(cfg: Config, params: nav.NavFilterParams, tl: Timeline, C: int):
     """``run(fs, chunk) -> RunOutput`` over :mod:`jaxslam.filters.nav_epochs` (equal to
-    ``_run_chunk`` with the deferred ESKF): epoch length, flush rows and records per epoch fixed
-    from the whole mission's layout, epochs per chunk padded to a power of two, so a mission's
-    chunks share a handful of compilations."""
+    ``_run_chunk`` with the deferred ESKF): epoch length, flush rows and records per epoch are
+    the largest any of the mission's chunks needs (a first pass over the chunks' layouts, one
+    chunk at a time), epochs per chunk padded to a power of two, so a mission's chunks share a
+    handful of compilations."""
     from jaxslam.filters import nav_epochs
 
     kw = dict(interval_s=cfg.filter.covariance_interval_s, mode=params.mode, yaw_aiding=params.yaw_aiding)
-    whole = nav_epochs.build_epoch_layout(arrays, **kw)
-    shape = dict(epoch_len=int(whole.dt.shape[1]), n_segments=whole.n_segments, n_records=int(whole.rec_x.shape[1]))
-    del whole
+    shape = dict(epoch_len=1, n_segments=1, n_records=1)
+    for s in range(0, tl.shape[0], C):
+        lay = nav_epochs.build_epoch_layout(_pad_blocks(tl.arrays(s, s + C), C), **kw)
+        shape = dict(epoch_len=max(shape["epoch_len"], int(lay.dt.shape[1])),
+                     n_segments=max(shape["n_segments"], lay.n_segments),
+                     n_records=max(shape["n_records"], int(lay.rec_x.shape[1])))
+        del lay
 
     def run(fs, chunk):
         lay = nav_epochs.build_epoch_layout(_pad_blocks(chunk, C), **kw, **shape, pow2_epochs=True)
@@ -361,12 +366,15 @@ def run_filter(
     ))  # core.init: the same pending structure in every chunk (one compilation)
     fs = fs0
     tl = prep.timeline
-    arrays = tl.arrays()
     n_blocks = tl.shape[0]
     # chunk length: a power of two up to chunk_blocks, so missions of any length reuse a
     # handful of compiled shapes (the last chunk is padded with no-op blocks)
     C = min(chunk_blocks, 1 << max(n_blocks - 1, 0).bit_length())
-    states, diags = [], []
+    # kept per chunk on the host: the block-end (x, P) and, per stream, the diagnostics of the
+    # slots where an update was attempted only (a slot array per stream would cost ~0.2 GB per
+    # hour of 200 Hz IMU for the few slots in 40 that hold a fix)
+    xs, Ps = [], []
+    diags: list[list[dict]] = []
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -375,33 +383,49 @@ def run_filter(
             total=n_blocks, desc=f"{ftype} {log.source}", unit="epoch", leave=False, disable=None
         )
     epochs = ftype == "eskf" and cfg.filter.eskf_engine == "epochs" and core.flush is not nav._identity
-    run_epochs = _epoch_runner(cfg, params, arrays, C) if epochs else None
+    run_epochs = _epoch_runner(cfg, params, tl, C) if epochs else None
     for s in range(0, n_blocks, C):
-        chunk = {k: a[s : s + C] for k, a in arrays.items()}
+        chunk = tl.arrays(s, s + C)  # dense for this chunk only
         m = chunk["dt"].shape[0]
         if run_epochs is not None:
             out = run_epochs(fs, chunk)
         else:
             out = _run_chunk(core, params, fs, _pad_blocks(chunk, C))
         fs = jax.tree_util.tree_map(lambda a: a[m - 1], out.states)
-        states.append(jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out.states))
-        diags.append(jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out.diag))
+        xs.append(jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out.states.x))
+        Ps.append(np.asarray(out.states.P[:m]))
+        diags.append([_attempted_updates(d, m, tl.slot_stamp_ns[s : s + m]) for d in out.diag])
+        del out
         if bar is not None:
             bar.update(m)
     if bar is not None:
         bar.close()
     cat = lambda *xs: np.concatenate(xs)  # noqa: E731
-    st = jax.tree_util.tree_map(cat, *states)
-    dg = jax.tree_util.tree_map(cat, *diags)
-    return _solution(log, cfg, prep, params, fs0, st, dg, ftype, time.perf_counter() - t_start)
+    x_blocks = jax.tree_util.tree_map(cat, *xs)
+    P_blocks = np.concatenate(Ps)
+    streams = [{k: np.concatenate([c[j][k] for c in diags]) for k in diags[0][j]} for j in range(len(diags[0]))]
+    return _solution(log, cfg, prep, params, fs0, x_blocks, P_blocks, streams, ftype, time.perf_counter() - t_start)
 
 
-def _solution(log, cfg, prep, params, fs0, st, dg, ftype, seconds) -> NavSolution:
-    """The NavSolution of a run from the initial state ``fs0`` and the block-end states ``st``."""
+def _attempted_updates(d, m: int, slot_stamp_ns: np.ndarray) -> dict:
+    """The diagnostics ``d`` (leading axes ``(B, K)``, first ``m`` blocks real) of the slots
+    where the update was attempted, with their stamps: ``{stamp_ns, innovation, S, nis,
+    accepted, loglik}`` (host arrays, slot order)."""
+    mask = np.asarray(d.attempted[:m])
+    out = {"stamp_ns": slot_stamp_ns[mask]}
+    for k in ("innovation", "S", "nis", "accepted", "loglik"):
+        out[k] = np.asarray(getattr(d, k)[:m])[mask]
+    return out
+
+
+def _solution(log, cfg, prep, params, fs0, x_blocks, P_blocks, streams, ftype, seconds) -> NavSolution:
+    """The NavSolution of a run from the initial state ``fs0``, the block-end states
+    ``x_blocks`` / covariances ``P_blocks`` (leading axis B) and, per stream, the attempted
+    updates (:func:`_attempted_updates`)."""
     al = prep.alignment
     tl = prep.timeline
-    first = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], fs0)
-    allst = jax.tree_util.tree_map(lambda a, b: np.concatenate([a, b]), first, st)
+    x = jax.tree_util.tree_map(lambda a, b: np.concatenate([np.asarray(a)[None], b]), fs0.x, x_blocks)
+    allst = FilterState(x=x, P=np.concatenate([np.asarray(fs0.P)[None], P_blocks]))
     stamps = np.concatenate([[tl.t0_ns], tl.block_stamp_ns]).astype(np.int64)
     R = allst.x.R
     q = np.asarray(_to_quat(jnp.asarray(R)))
@@ -417,17 +441,15 @@ def _solution(log, cfg, prep, params, fs0, st, dg, ftype, seconds) -> NavSolutio
     if prep.yaw_stream:
         names, topics, dofs = names + ["imu_yaw"], topics + [f"{log.imu.topic} (orientation)"], dofs + [1]
     sensors = {}
-    stamp_slots = tl.slot_stamp_ns
     for j, name in enumerate(names):
-        d = dg[j]
-        mask = np.asarray(d.attempted)
+        d = streams[j]
         sensors[name] = SensorDiagnostics(
-            stamp_ns=stamp_slots[mask],
-            innovation=np.asarray(d.innovation)[mask],
-            S=np.asarray(d.S)[mask],
-            nis=np.asarray(d.nis)[mask],
-            accepted=np.asarray(d.accepted)[mask],
-            loglik=np.asarray(d.loglik)[mask],
+            stamp_ns=d["stamp_ns"],
+            innovation=d["innovation"],
+            S=d["S"],
+            nis=d["nis"],
+            accepted=d["accepted"],
+            loglik=d["loglik"],
             dof=dofs[j],
             topic=topics[j],
         )

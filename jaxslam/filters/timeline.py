@@ -11,6 +11,7 @@ serves any mission and the estimator state is recorded once per block.
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
 import numpy as np
 
@@ -21,40 +22,77 @@ __all__ = ["Timeline", "build_timeline"]
 class Timeline:
     """Fixed-shape event blocks. B blocks of K slots, A antennas.
 
-    dt (B, K) s; gyro, accel (B, K, 3) the covering IMU sample (FRD); y (B, K, A, 3) antenna
-    positions NED (m); cov (B, K, A, 3, 3) message covariance NED (m^2; NaN when unknown);
-    has (B, K, A) bool; slot_stamp_ns (B, K) event stamps (-1 for padding);
-    block_stamp_ns (B,) stamp at the end of each block (output stamps); t0_ns the stamp of the
-    initial state; imu_used: number of IMU samples propagated; gnss_used per antenna;
-    gnss_outside: fixes outside the IMU span (counted, not used).
+    dt (B, K) s; gyro, accel (B, K, 3) the covering IMU sample (FRD); slot_stamp_ns (B, K)
+    event stamps (-1 for padding); block_stamp_ns (B,) stamp at the end of each block (output
+    stamps); t0_ns the stamp of the initial state; imu_used: number of IMU samples propagated;
+    gnss_used per antenna; gnss_outside: fixes outside the IMU span (counted, not used).
+
+    The fixes are stored per slot that holds one (a few slots in 40 at 200 Hz IMU and 5 Hz
+    GNSS): fix_slot (F,) flat slot ``b * K + k`` (increasing), fix_y (F, A, 3) antenna positions
+    NED (m), fix_cov (F, A, 3, 3) message covariance NED (m^2; NaN when unknown), fix_has (F, A).
+    The dense per-slot views the scan consumes, y (B, K, A, 3), cov (B, K, A, 3, 3) and has
+    (B, K, A), are built on demand (:attr:`y`, :attr:`cov`, :attr:`has`, :meth:`arrays` for a
+    range of blocks): dense for a whole hour they would take ~170 MB.
     """
 
     dt: np.ndarray
     gyro: np.ndarray
     accel: np.ndarray
-    y: np.ndarray
-    cov: np.ndarray
-    has: np.ndarray
     slot_stamp_ns: np.ndarray
     block_stamp_ns: np.ndarray
     t0_ns: int
     imu_used: int
     gnss_used: tuple[int, ...]
     gnss_outside: tuple[int, ...]
+    fix_slot: np.ndarray
+    fix_y: np.ndarray
+    fix_cov: np.ndarray
+    fix_has: np.ndarray
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        return self.has.shape  # (B, K, A)
+        return self.dt.shape + (self.fix_has.shape[1],)  # (B, K, A)
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The arrays the scan consumes, leading axes (B, K)."""
+    def _dense(self, values: np.ndarray, fill, start: int, stop: int) -> np.ndarray:
+        B, K, A = self.shape
+        n = stop - start
+        out = np.full((n * K,) + values.shape[1:], fill, dtype=values.dtype)
+        lo, hi = np.searchsorted(self.fix_slot, [start * K, stop * K])
+        out[self.fix_slot[lo:hi] - start * K] = values[lo:hi]
+        return out.reshape((n, K) + values.shape[1:])
+
+    def _range(self, start: int, stop: Optional[int]) -> tuple[int, int]:
+        B = self.dt.shape[0]
+        stop = B if stop is None else min(int(stop), B)
+        start = min(max(int(start), 0), stop)
+        return start, stop
+
+    @property
+    def y(self) -> np.ndarray:
+        """(B, K, A, 3) antenna positions per slot (0 where none); a new dense array."""
+        return self._dense(self.fix_y, 0.0, 0, self.dt.shape[0])
+
+    @property
+    def cov(self) -> np.ndarray:
+        """(B, K, A, 3, 3) message covariances per slot (NaN where none); a new dense array."""
+        return self._dense(self.fix_cov, np.nan, 0, self.dt.shape[0])
+
+    @property
+    def has(self) -> np.ndarray:
+        """(B, K, A) whether the slot holds antenna a's fix; a new dense array."""
+        return self._dense(self.fix_has, False, 0, self.dt.shape[0])
+
+    def arrays(self, start: int = 0, stop: Optional[int] = None) -> dict[str, np.ndarray]:
+        """The arrays the scan consumes for blocks ``start:stop`` (default all), leading axes
+        (blocks, K): dt, gyro, accel, y, cov, has (the last three built dense for the range)."""
+        start, stop = self._range(start, stop)
         return {
-            "dt": self.dt,
-            "gyro": self.gyro,
-            "accel": self.accel,
-            "y": self.y,
-            "cov": self.cov,
-            "has": self.has,
+            "dt": self.dt[start:stop],
+            "gyro": self.gyro[start:stop],
+            "accel": self.accel[start:stop],
+            "y": self._dense(self.fix_y, 0.0, start, stop),
+            "cov": self._dense(self.fix_cov, np.nan, start, stop),
+            "has": self._dense(self.fix_has, False, start, stop),
         }
 
 
@@ -99,16 +137,23 @@ def build_timeline(
     prev_t = np.concatenate([[t0], ev_t[:-1]])
     ev_dt = (ev_t - prev_t).astype(np.float64) * 1e-9
 
-    ev_y = np.zeros((n_ev, n_ant, 3))
-    ev_cov = np.full((n_ev, n_ant, 3, 3), np.nan)
-    ev_has = np.zeros((n_ev, n_ant), dtype=bool)
+    # fixes per event that holds one (not a dense per-event array: few events hold a fix)
+    ev_of = []  # per antenna: event index of each fix inside the IMU span
+    for stamps, _, _ in gnss:
+        stamps = np.asarray(stamps, dtype=np.int64)
+        ev_of.append(np.searchsorted(ev_t, stamps[(stamps > t0) & (stamps <= t_end)]))
+    fix_ev = np.unique(np.concatenate([np.zeros(0, np.int64)] + ev_of))
+    n_fix = fix_ev.shape[0]
+    fix_y = np.zeros((n_fix, n_ant, 3))
+    fix_cov = np.full((n_fix, n_ant, 3, 3), np.nan)
+    fix_has = np.zeros((n_fix, n_ant), dtype=bool)
     for a, (stamps, y, cov) in enumerate(gnss):
         stamps = np.asarray(stamps, dtype=np.int64)
         inside = (stamps > t0) & (stamps <= t_end)
-        idx = np.searchsorted(ev_t, stamps[inside])
-        ev_y[idx, a] = np.asarray(y)[inside]
-        ev_cov[idx, a] = np.asarray(cov)[inside]
-        ev_has[idx, a] = True
+        idx = np.searchsorted(fix_ev, ev_of[a])
+        fix_y[idx, a] = np.asarray(y)[inside]
+        fix_cov[idx, a] = np.asarray(cov)[inside]
+        fix_has[idx, a] = True
 
     # --- blocks ending at every output_every-th IMU stamp (and at the last one)
     out_idx = np.arange(start_index + output_every, n, output_every)
@@ -134,13 +179,14 @@ def build_timeline(
         dt=blockify(ev_dt, 0.0),
         gyro=blockify(np.asarray(gyro, dtype=np.float64)[sample], 0.0),
         accel=blockify(np.asarray(accel, dtype=np.float64)[sample], 0.0),
-        y=blockify(ev_y, 0.0),
-        cov=blockify(ev_cov, np.nan),
-        has=blockify(ev_has, False, bool),
         slot_stamp_ns=blockify(ev_t, -1, np.int64),
         block_stamp_ns=block_end.astype(np.int64),
         t0_ns=t0,
         imu_used=int(n - 1 - start_index),
         gnss_used=tuple(used),
         gnss_outside=tuple(outside),
+        fix_slot=(block_of[fix_ev] * K + slot[fix_ev]).astype(np.int64),
+        fix_y=fix_y,
+        fix_cov=fix_cov,
+        fix_has=fix_has,
     )
