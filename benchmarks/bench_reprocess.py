@@ -169,7 +169,10 @@ def _batch_subprocess(files, outdir: Path, cache: Path, workers: int, force: boo
 
 def peak_memory(mcap: Path, work: Path, smoother: str) -> dict:
     """``jaxslam reprocess`` of ``mcap`` (ESKF, ``smoother``, every output) in a fresh process;
-    its peak resident memory (``ru_maxrss``) and wall time."""
+    its peak resident memory and wall time. The peak is the child's ``VmHWM`` (its own address
+    space since ``exec``), not ``ru_maxrss``: Linux folds the high-water mark of the forked copy
+    of this parent into the child's ``ru_maxrss`` at ``exec``, and this parent has just simulated
+    the mission (earlier figures of 0.8 GB per hour were mostly that)."""
     import json
     import subprocess
 
@@ -180,7 +183,9 @@ def peak_memory(mcap: Path, work: Path, smoother: str) -> dict:
         "import json,resource,sys\n"
         "from jaxslam.cli.main import main\n"
         f"rc=main(['reprocess',{str(mcap)!r},'-o',{str(out)!r},'-c',{str(cfg)!r},'--share','-q'])\n"
-        "print(json.dumps({'rc':rc,'maxrss_kb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))\n"
+        "hwm=[l for l in open('/proc/self/status') if l.startswith('VmHWM:')]\n"
+        "kb=int(hwm[0].split()[1]) if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "print(json.dumps({'rc':rc,'maxrss_kb':kb}))\n"
     )
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

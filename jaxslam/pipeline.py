@@ -351,11 +351,15 @@ def run_filter(
     filter_type: Optional[str] = None,
     progress: bool = True,
     chunk_blocks: int = CHUNK_BLOCKS,
+    prep: Optional[Prepared] = None,
 ) -> NavSolution:
-    """Filter a whole mission; returns the solution at the output rate with diagnostics."""
+    """Filter a whole mission; returns the solution at the output rate with diagnostics.
+
+    prep: :func:`prepare` of ``(log, cfg)`` when the caller has it (the smoother needs it too);
+    default: prepared here."""
     t_start = time.perf_counter()
     ftype = filter_type or cfg.filter.type
-    prep = prepare(log, cfg)
+    prep = prepare(log, cfg) if prep is None else prep
     params = nav_params(cfg, prep)
     core = make_core(ftype, cfg)
     fs0 = core.init(initial_filter_state(

@@ -37,3 +37,31 @@ def test_release_frees_the_mappings_of_compiled_executables():
     assert n2 - n0 <= 0.2 * (n1 - n0), (n0, n1, n2)
     # and the functions still work (recompiled)
     assert float(fns[5](jnp.zeros(8))[0]) == pytest.approx(1.0, abs=1e-15)
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    raise AssertionError("no VmRSS")
+
+
+def test_release_heap_returns_freed_small_blocks_to_the_os():
+    """Freed blocks below glibc's mmap threshold stay resident until trimmed: 200 MB in 64 KB
+    arrays (heap, not mmap), every other one kept alive (a fragmented heap: no free top to
+    shrink), the rest freed; the trim gives back at least half of the freed 100 MB."""
+    import numpy as np
+
+    jit_memory.release_heap()
+    base = _rss_mb()
+    blocks = [np.ones(8192) for _ in range(3200)]  # 3200 x 64 KB
+    keep = blocks[1::2]
+    grown = _rss_mb() - base
+    assert grown > 150.0
+    del blocks
+    freed_but_resident = _rss_mb() - base
+    assert jit_memory.release_heap() is True
+    after = _rss_mb() - base
+    assert freed_but_resident - after > 0.5 * 100.0, (grown, freed_but_resident, after)
+    assert len(keep) == 1600 and float(sum(b[0] for b in keep[:10])) == 10.0

@@ -57,3 +57,26 @@ def release_compiled(fraction: float = 0.4, force: bool = False) -> bool:
     jax.clear_caches()
     gc.collect()
     return True
+
+
+def release_heap() -> bool:
+    """Give the C heap's free memory back to the operating system (glibc ``malloc_trim(0)``,
+    after a garbage collection); returns whether it could (False off glibc).
+
+    A mission's stages free hundreds of MB of host arrays and XLA buffers (chunk inputs and
+    outputs, timelines, decoded messages), but glibc keeps freed blocks below its (adaptive,
+    up to 32 MB) mmap threshold on the heap, where later stages of other sizes reuse them
+    poorly: measured on a 2-hour mission, the resident size after the filter fell from 1295 MB
+    to 737 MB with a trim, and the peak of the whole reprocess by ~200 MB. The batch runner
+    calls this between the stages of a mission."""
+    gc.collect()
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return False
+    trim.argtypes = [ctypes.c_size_t]
+    trim(0)
+    return True

@@ -245,14 +245,16 @@ def reprocess_mission(
     (InputError, AlignmentError, OSError, ...).
 
     mission_label: the mission as recorded in summary.json (default: ``mission`` as given)."""
+    from jaxslam.batch.jit_memory import release_heap
     from jaxslam.io.outputs import write_outputs
-    from jaxslam.pipeline import run_filter
+    from jaxslam.pipeline import prepare, run_filter
 
     t_start = time.perf_counter() if t_start is None else t_start
     timings = {}
     t0 = time.perf_counter()
     mission_log = read_log(mission, cfg)
     timings["read"] = time.perf_counter() - t0
+    release_heap()  # between stages: freed host memory back to the OS (bounds the peak)
     logging.getLogger("jaxslam.reprocess").info(
         "%s: %d IMU samples, GNSS %s",
         mission,
@@ -260,15 +262,19 @@ def reprocess_mission(
         ", ".join(f"{role} {fx.n} fixes" for role, fx in mission_log.gnss.items()) or "none",
     )
     t0 = time.perf_counter()
-    sol = run_filter(mission_log, cfg, filter_type=cfg.filter.type, progress=progress)
+    prep = prepare(mission_log, cfg)  # shared by the filter and the smoother
+    sol = run_filter(mission_log, cfg, filter_type=cfg.filter.type, progress=progress, prep=prep)
     timings["filter"] = time.perf_counter() - t0
+    release_heap()
     smoothed = None
     if smooth:
         from jaxslam.smoother.mission import smooth_log_configured
 
         t0 = time.perf_counter()
-        smoothed = smooth_log_configured(mission_log, cfg, sol)
+        smoothed = smooth_log_configured(mission_log, cfg, sol, prep=prep)
         timings["smoother"] = time.perf_counter() - t0
+    del prep
+    release_heap()
     sonar_outputs = None
     from jaxslam.sonar.mission import mission_has_topic
 

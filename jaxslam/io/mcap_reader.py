@@ -302,8 +302,12 @@ def _order_and_dedupe(path, sink: _Sink, stamps, values, tol_ns: int, counts: di
             path, sink, field="header.stamp", stamp=stamps[i], kind="time",
         )
     late = back > 0
-    order = np.argsort(stamps, kind="stable")
-    s, v = stamps[order], values[order]
+    if late.any():
+        order = np.argsort(stamps, kind="stable")
+        s, v = stamps[order], values[order]
+    else:  # in order (the common case): no sorted copies of a whole topic
+        order = np.arange(n)
+        s, v = stamps, values
     same = s[1:] == s[:-1]
     if np.any(same):
         a, b = v[:-1][same], v[1:][same]
@@ -321,6 +325,8 @@ def _order_and_dedupe(path, sink: _Sink, stamps, values, tol_ns: int, counts: di
     keep[1:] = ~same
     counts["duplicates_dropped"] = int(n - keep.sum())
     counts["reordered"] = int(late[order[keep]].sum())
+    if counts["duplicates_dropped"] == 0:
+        return s, v
     return s[keep], v[keep]
 
 
@@ -334,7 +340,9 @@ def _finish_imu(path, sink: _ImuSink, tol_ns: int) -> tuple[ImuSamples, dict]:
     used[:, 10] = True
     used[:, 6:10] = has_q[:, None]
     _check_finite(path, sink, st, v, used)
-    v = np.where(used, v, np.nan)  # unused entries must not tell duplicates apart
+    del used
+    v[~has_q, 6:10] = np.nan  # unused entries must not tell duplicates apart (in place: the
+    # sink's own storage, dropped after this; a copy would cost ~90 MB per hour of 200 Hz IMU)
     st, v = _order_and_dedupe(path, sink, st, v, tol_ns, counts)
     has_q = v[:, 10] != -1.0
     qn = np.linalg.norm(v[:, 6:10], axis=1)

@@ -697,12 +697,14 @@ def chain_marginals(graph: Graph, values: Values) -> np.ndarray:
     return 0.5 * (out + np.swapaxes(out, 1, 2))
 
 
-def smooth_log(log, cfg: Config, filt: NavSolution, fixed_lag: Optional[FixedLag] = None, **kwargs) -> SmootherResult:
+def smooth_log(log, cfg: Config, filt: NavSolution, fixed_lag: Optional[FixedLag] = None,
+               prep: Optional[Prepared] = None, **kwargs) -> SmootherResult:
     """Smooth ``log`` given the filter's solution ``filt`` of it (same configuration); with
-    ``fixed_lag`` in bounded memory (`smooth_mission_fixed_lag`)."""
+    ``fixed_lag`` in bounded memory (`smooth_mission_fixed_lag`). prep: ``pipeline.prepare(log,
+    cfg)`` when the caller has it (the filter's), else prepared here."""
     from jaxslam import pipeline
 
-    prep = pipeline.prepare(log, cfg)
+    prep = pipeline.prepare(log, cfg) if prep is None else prep
     fs0 = pipeline.initial_filter_state(
         prep, jnp.asarray(cfg.imu.initial_accel_bias), jnp.asarray(cfg.imu.initial_gyro_bias)
     )
@@ -711,11 +713,11 @@ def smooth_log(log, cfg: Config, filt: NavSolution, fixed_lag: Optional[FixedLag
     return smooth_mission(cfg, prep, filt, fs0, **kwargs)
 
 
-def smooth_log_configured(log, cfg: Config, filt: NavSolution) -> SmootherResult:
+def smooth_log_configured(log, cfg: Config, filt: NavSolution, prep: Optional[Prepared] = None) -> SmootherResult:
     """:func:`smooth_log` as the ``smoother`` section of ``cfg`` says (``mode`` "batch" or
     "fixed_lag" with its window and step; LM iterations per solve)."""
     sm = cfg.smoother
     solver = LevenbergMarquardt(max_iterations=sm.max_iterations)
     if sm.mode == "fixed_lag":
-        return smooth_log(log, cfg, filt, FixedLag(sm.window_keyframes, sm.step_keyframes, solver))
-    return smooth_log(log, cfg, filt, solver=solver)
+        return smooth_log(log, cfg, filt, FixedLag(sm.window_keyframes, sm.step_keyframes, solver), prep=prep)
+    return smooth_log(log, cfg, filt, prep=prep, solver=solver)
