@@ -10,7 +10,8 @@ the message has one (``orientation_covariance[0] != -1``), NaN rows otherwise;
 (unknown) -> NaN covariance, so the filter falls back to the configured sigmas.
 
 Streaming: the file is read once, linearly, record by record (``mcap.stream_reader.StreamReader``
-with chunk and data CRC validation), and only the used numbers of each message are appended to
+with data CRC validation for the top-level records; the records inside each chunk are split here,
+after the chunk's CRC check, without building a ``Message`` object per message), and only the used numbers of each message are appended to
 growing numpy buffers; no message objects are kept. Payloads are decoded with
 ``mcap_ros2.decoder.DecoderFactory``; for channels whose schema has the standard field list the
 reader then switches to a ``struct`` fast path (about 3x faster on the whole read) once the
@@ -61,13 +62,23 @@ import json
 import math
 import os
 import struct
+import zlib
+from io import BytesIO
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional
 
 import numpy as np
-from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimitExceeded
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import (
+    EndOfFile,
+    InvalidMagic,
+    McapError,
+    RecordLengthLimitExceeded,
+    UnsupportedCompressionError,
+)
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_ros2.decoder import DecoderFactory
@@ -506,6 +517,72 @@ def _topics_present(channels: Mapping[int, Channel], schemas: Mapping[int, Schem
     return "topics present: " + ", ".join(f"{t} ({s})" for t, s in sorted(seen.items()))
 
 
+_U64 = struct.Struct("<Q")
+_MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time (22 bytes)
+
+
+def _chunk_bytes(chunk: Chunk) -> bytes:
+    """The decompressed records of a chunk, CRC-checked (as ``mcap``'s own reader does, with the
+    same exceptions)."""
+    if chunk.compression == "zstd":
+        import zstandard
+
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        try:
+            import lz4.frame as lz4
+        except ImportError as e:
+            raise UnsupportedCompressionError("lz4") from e
+        data = lz4.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise UnsupportedCompressionError(chunk.compression)
+    if chunk.uncompressed_crc != 0:
+        crc = zlib.crc32(data)
+        if crc != chunk.uncompressed_crc:
+            raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
+    return data
+
+
+def _chunk_records(chunk: Chunk):
+    """The records of a chunk, in order: ``(channel_id, payload)`` for messages (no
+    :class:`Message` objects: on a 200 Hz log the per-record parsing of ``mcap``'s stream reader
+    took ~70% of the read), :class:`Schema` / :class:`Channel` records parsed by ``mcap``;
+    other opcodes skipped (as ``mcap`` does). A record running past the chunk end raises."""
+    data = _chunk_bytes(chunk)
+    end = len(data)
+    pos = 0
+    while pos < end:
+        if end - pos < 9:
+            raise McapError(f"truncated record header inside a chunk ({end - pos} bytes left)")
+        op = data[pos]
+        (length,) = _U64.unpack_from(data, pos + 1)
+        pos += 9
+        if length > end - pos:
+            raise McapError(f"record of {length} bytes runs past the end of its chunk ({end - pos} left)")
+        if op == Opcode.MESSAGE:
+            if length < _MSG_HEAD.size:
+                raise McapError(f"message record of {length} bytes inside a chunk (at least 22)")
+            yield _MSG_HEAD.unpack_from(data, pos)[0], data[pos + 22 : pos + length]
+        elif op == Opcode.SCHEMA or op == Opcode.CHANNEL:
+            stream = ReadDataStream(BytesIO(data[pos : pos + length]))
+            yield (Schema if op == Opcode.SCHEMA else Channel).read(stream)
+        pos += length
+
+
+class _LinearReader(StreamReader):
+    """``mcap``'s stream reader that skips Message Index records unparsed (the linear pass never
+    uses them; parsing their entries one by one was a third of the read). Their bytes still go
+    through the data-section CRC."""
+
+    def _read_record(self, opcode: int, length: int):
+        if opcode == Opcode.MESSAGE_INDEX:
+            self._stream.read(length)
+            return None
+        return super()._read_record(opcode, length)
+
+
 def _linear_pass(path: Path, wanted: dict[str, str], sinks: dict[str, _Sink]):
     """Read every record once; fill ``sinks``. Returns (channels, schemas, origin_lla)."""
     schemas: dict[int, Schema] = {}
@@ -523,53 +600,56 @@ def _linear_pass(path: Path, wanted: dict[str, str], sinks: dict[str, _Sink]):
                 file=path, kind="not_mcap",
             )
         try:
-            reader = StreamReader(f, validate_crcs=True, record_size_limit=max(size, 1024))
-            for rec in reader.records:
-                if isinstance(rec, Message):
-                    h = handlers.get(rec.channel_id)
-                    if h is None:
-                        if rec.channel_id not in channels:
-                            raise McapError(f"message on unknown channel id {rec.channel_id}")
-                        continue
-                    sink = h.sink
-                    current_topic = sink.topic
-                    sec, nsec, row = h.row(rec.data)
-                    if not 0 <= nsec < _NS:
-                        raise InputError(
-                            f"nanoseconds {nsec} not in [0, 1e9)", file=path, topic=sink.topic,
-                            field="header.stamp.nanosec", stamp_ns=sec * _NS, kind="time",
-                        )
-                    stamp = sec * _NS + nsec
-                    sink.push(stamp, row)
-                    last_good = stamp
-                    current_topic = None  # errors from here on are not this message's
-                elif isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                    role = wanted.get(rec.topic)
-                    if role is None or rec.id in handlers:  # channels repeat in the summary
-                        continue
-                    sc = schemas.get(rec.schema_id) if rec.schema_id else None
-                    if rec.schema_id and sc is None:
-                        raise McapError(
-                            f"channel {rec.topic} refers to unknown schema id {rec.schema_id}"
-                        )
-                    problem = _schema_problem(sc, rec, _ROLES[role])
-                    if problem:
-                        raise InputError(problem, file=path, topic=rec.topic, kind="schema")
-                    current_topic = rec.topic
-                    decode = factory.decoder_for(rec.message_encoding, sc)
-                    if decode is None:  # pragma: no cover - _schema_problem rules this out
-                        raise InputError("no ROS 2 decoder for this channel", file=path,
-                                         topic=rec.topic, kind="schema")
-                    standard = _STANDARD_FIELDS[_ROLES[role]]
-                    fast_ok = _FAST_CDR and _main_fields(sc.data.decode()) == standard
-                    handlers[rec.id] = _Channel(sinks[rec.topic], decode, fast_ok)
-                    current_topic = None
-                elif isinstance(rec, Metadata) and rec.name == MISSION_METADATA:
-                    if "origin_lla" in rec.metadata:
-                        origin_lla = _parse_origin(path, rec.metadata["origin_lla"])
+            reader = _LinearReader(f, validate_crcs=True, record_size_limit=max(size, 1024), emit_chunks=True)
+            for top in reader.records:
+                for rec in (_chunk_records(top) if isinstance(top, Chunk) else (top,)):
+                    if isinstance(rec, tuple) or isinstance(rec, Message):
+                        # a message: (channel_id, payload) from a chunk, or a Message outside chunks
+                        channel_id, payload = rec if isinstance(rec, tuple) else (rec.channel_id, rec.data)
+                        h = handlers.get(channel_id)
+                        if h is None:
+                            if channel_id not in channels:
+                                raise McapError(f"message on unknown channel id {channel_id}")
+                            continue
+                        sink = h.sink
+                        current_topic = sink.topic
+                        sec, nsec, row = h.row(payload)
+                        if not 0 <= nsec < _NS:
+                            raise InputError(
+                                f"nanoseconds {nsec} not in [0, 1e9)", file=path, topic=sink.topic,
+                                field="header.stamp.nanosec", stamp_ns=sec * _NS, kind="time",
+                            )
+                        stamp = sec * _NS + nsec
+                        sink.push(stamp, row)
+                        last_good = stamp
+                        current_topic = None  # errors from here on are not this message's
+                    elif isinstance(rec, Schema):
+                        schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        channels[rec.id] = rec
+                        role = wanted.get(rec.topic)
+                        if role is None or rec.id in handlers:  # channels repeat in the summary
+                            continue
+                        sc = schemas.get(rec.schema_id) if rec.schema_id else None
+                        if rec.schema_id and sc is None:
+                            raise McapError(
+                                f"channel {rec.topic} refers to unknown schema id {rec.schema_id}"
+                            )
+                        problem = _schema_problem(sc, rec, _ROLES[role])
+                        if problem:
+                            raise InputError(problem, file=path, topic=rec.topic, kind="schema")
+                        current_topic = rec.topic
+                        decode = factory.decoder_for(rec.message_encoding, sc)
+                        if decode is None:  # pragma: no cover - _schema_problem rules this out
+                            raise InputError("no ROS 2 decoder for this channel", file=path,
+                                             topic=rec.topic, kind="schema")
+                        standard = _STANDARD_FIELDS[_ROLES[role]]
+                        fast_ok = _FAST_CDR and _main_fields(sc.data.decode()) == standard
+                        handlers[rec.id] = _Channel(sinks[rec.topic], decode, fast_ok)
+                        current_topic = None
+                    elif isinstance(rec, Metadata) and rec.name == MISSION_METADATA:
+                        if "origin_lla" in rec.metadata:
+                            origin_lla = _parse_origin(path, rec.metadata["origin_lla"])
         except InputError:
             raise
         except Exception as exc:  # noqa: BLE001 - every library failure becomes an InputError
