@@ -62,24 +62,17 @@ import json
 import math
 import os
 import struct
-import zlib
 from io import BytesIO
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import (
-    EndOfFile,
-    InvalidMagic,
-    McapError,
-    RecordLengthLimitExceeded,
-    UnsupportedCompressionError,
-)
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimitExceeded
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_ros2.decoder import DecoderFactory
 
@@ -521,37 +514,13 @@ _U64 = struct.Struct("<Q")
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time (22 bytes)
 
 
-def _chunk_bytes(chunk: Chunk) -> bytes:
-    """The decompressed records of a chunk, CRC-checked (as ``mcap``'s own reader does, with the
-    same exceptions)."""
-    if chunk.compression == "zstd":
-        import zstandard
-
-        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
-    elif chunk.compression == "lz4":
-        try:
-            import lz4.frame as lz4
-        except ImportError as e:
-            raise UnsupportedCompressionError("lz4") from e
-        data = lz4.decompress(chunk.data)
-    elif chunk.compression == "":
-        data = chunk.data
-    else:
-        raise UnsupportedCompressionError(chunk.compression)
-    if chunk.uncompressed_crc != 0:
-        crc = zlib.crc32(data)
-        if crc != chunk.uncompressed_crc:
-            raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
-    return data
-
-
 def _chunk_records(chunk: Chunk):
     """The records of a chunk, in order: ``(channel_id, payload)`` for messages (no
     :class:`Message` objects: on a 200 Hz log the per-record parsing of ``mcap``'s stream reader
     took ~70% of the read), :class:`Schema` / :class:`Channel` records parsed by ``mcap``;
     other opcodes skipped (as ``mcap`` does). A record running past the chunk end raises."""
-    data = _chunk_bytes(chunk)
-    end = len(data)
+    stream, end = get_chunk_data_stream(chunk, validate_crc=True)  # mcap's decompression and CRC
+    data = stream.read(end)
     pos = 0
     while pos < end:
         if end - pos < 9:
@@ -603,7 +572,7 @@ def _linear_pass(path: Path, wanted: dict[str, str], sinks: dict[str, _Sink]):
             reader = _LinearReader(f, validate_crcs=True, record_size_limit=max(size, 1024), emit_chunks=True)
             for top in reader.records:
                 for rec in (_chunk_records(top) if isinstance(top, Chunk) else (top,)):
-                    if isinstance(rec, tuple) or isinstance(rec, Message):
+                    if isinstance(rec, (tuple, Message)):
                         # a message: (channel_id, payload) from a chunk, or a Message outside chunks
                         channel_id, payload = rec if isinstance(rec, tuple) else (rec.channel_id, rec.data)
                         h = handlers.get(channel_id)
