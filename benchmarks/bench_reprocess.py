@@ -3,7 +3,8 @@
 Usage::
 
     python benchmarks/bench_reprocess.py --smoke   # 30 s mission, batch of 4 x 20 s
-    python benchmarks/bench_reprocess.py           # one hour, batch of 8 x 5 min
+    python benchmarks/bench_reprocess.py           # one hour, batches of 8 x 5 min and 8 x 30 min
+    python benchmarks/bench_reprocess.py --only-batch --batch-minutes 60   # 8 one-hour missions
 
 What is measured
 ----------------
@@ -28,7 +29,11 @@ What is measured
   then ``force`` reruns on 1 worker (in the driver) and 2 spawned workers, both loading the
   compiled executables from the warm cache. Reported: batch
   wall time, speed-up 2 vs 1 worker, and per mission seconds (the first mission of the cold batch
-  against the others shows what compilation costs and that later missions do not pay it).
+  against the others shows what compilation costs and that later missions do not pay it). A
+  worker's first mission still costs more with a warm cache (tracing, loading ~170 executables,
+  first imports: ~10 s here), once per worker process: the speed-up of n missions on 2 workers is
+  bounded by ``(F + (n-1) m) / (F + (n/2-1) m)`` for a first mission F and the others m, printed
+  next to it. It is therefore run for short (5 min) and realistic (30 min) missions.
 
 The machine is shared: absolute seconds only mean something next to the ratios and the load
 average printed with them (``_common.machine_info``).
@@ -221,6 +226,32 @@ def memory_scaling(work: Path, hours: list[float], smoother: str) -> list[dict]:
     return rows
 
 
+def _batches(work: Path, batch_n: int, lengths: list[float]) -> int:
+    """The batch of ``batch_n`` copies of a simulated mission, once per mission length."""
+    for batch_s in lengths:
+        short = work / f"short{batch_s:.0f}.mcap"
+        simulate(short, batch_s, 10.0 if batch_s <= 600 else 60.0, seed=3)
+        bw = work / f"batchwork{batch_s:.0f}"
+        bw.mkdir(exist_ok=True)
+        brows = batch(short, bw, batch_n)
+        for r in brows:
+            emit({"bench": "batch", "mission_s": batch_s, **r})
+        table(brows, [("run", "run"), ("missions", "missions"), ("batch_s", "batch s"),
+                      ("driver_s", "with start-up s"), ("first_mission_s", "first mission s"),
+                      ("other_missions_mean_s", "other missions mean s"), ("failed", "failed")],
+              title=f"batch of {batch_n} x {batch_s:.0f} s missions (ESKF)")
+        speedup = brows[1]["batch_s"] / brows[2]["batch_s"]
+        # what bounds the speed-up: with F the first mission of a worker (cache loads, tracing),
+        # m the others, 1 worker takes F + (n-1) m, 2 workers F + (n/2-1) m plus their start-up
+        f, m = brows[1]["first_mission_s"], brows[1]["other_missions_mean_s"]
+        bound = (f + (batch_n - 1) * m) / (f + (batch_n / 2 - 1) * m)
+        print(f"speed-up 2 workers vs 1 (warm cache, {batch_s / 60:.0f}-min missions): {speedup:.2f}x "
+              f"(target >= 1.8 on 2 free cores; bound from the 1-worker run's first {f:.1f} s and other "
+              f"missions {m:.1f} s, without the workers' start-up: {bound:.2f}x)")
+        emit({"bench": "batch_speedup", "mission_s": batch_s, "speedup_2_vs_1": speedup, "bound": bound})
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--smoke", action="store_true", help="small sizes (CI)")
@@ -232,13 +263,21 @@ def main(argv=None) -> int:
                     help="peak memory of reprocess (fixed-lag smoother) for missions of these lengths "
                          "(default: 0.25 0.5 1; smoke: 0.01 0.02)")
     ap.add_argument("--only-memory", action="store_true", help="only the memory scaling")
+    ap.add_argument("--only-batch", action="store_true", help="only the batches")
+    ap.add_argument("--batch-minutes", type=float, nargs="+", metavar="MIN",
+                    help="mission length of the batch of 8, one batch per value (default: 5 30; "
+                         "smoke: a batch of 4 x 20 s)")
     args = ap.parse_args(argv)
     smoother = args.smoother or "batch"
-    mission_s, batch_n, batch_s = (30.0, 4, 20.0) if args.smoke else (3600.0, 8, 300.0)
+    mission_s, batch_n = (30.0, 4) if args.smoke else (3600.0, 8)
+    batch_lengths = [m * 60.0 for m in args.batch_minutes] if args.batch_minutes else (
+        [20.0] if args.smoke else [300.0, 1800.0])
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_reprocess_"))
     work.mkdir(parents=True, exist_ok=True)
     emit({"bench": "reprocess", "smoke": args.smoke, **machine_info()})
     try:
+        if args.only_batch:
+            return _batches(work, batch_n, batch_lengths)
         hours = args.memory_hours or ([0.01, 0.02] if args.smoke else [0.25, 0.5, 1.0])
         mrows = memory_scaling(work, hours, "fixed_lag")
         for r in mrows:
@@ -275,20 +314,7 @@ def main(argv=None) -> int:
         if args.no_batch:
             return 0
 
-        short = work / "short.mcap"
-        simulate(short, batch_s, 10.0, seed=3)
-        bw = work / "batchwork"
-        bw.mkdir(exist_ok=True)
-        brows = batch(short, bw, batch_n)
-        for r in brows:
-            emit({"bench": "batch", **r})
-        table(brows, [("run", "run"), ("missions", "missions"), ("batch_s", "batch s"),
-                      ("driver_s", "with start-up s"), ("first_mission_s", "first mission s"),
-                      ("other_missions_mean_s", "other missions mean s"), ("failed", "failed")],
-              title=f"batch of {batch_n} x {batch_s:.0f} s missions (ESKF)")
-        speedup = brows[1]["batch_s"] / brows[2]["batch_s"]
-        print(f"speed-up 2 workers vs 1 (warm cache): {speedup:.2f}x (target >= 1.8 on 2 free cores)")
-        emit({"bench": "batch_speedup", "speedup_2_vs_1": speedup})
+        _batches(work, batch_n, batch_lengths)
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)

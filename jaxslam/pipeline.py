@@ -45,6 +45,7 @@ __all__ = [
 ]
 
 CHUNK_BLOCKS = 1024  # blocks per compiled chunk (~100 s at 10 Hz output)
+EPOCH_MULTIPLE = 64  # GNSS epochs per chunk of the ESKF epoch engine: a multiple of this
 _K_QUANTUM = 8  # block length is padded to a multiple of this, so missions share compilations
 
 _ROLES = ("gnss_primary", "gnss_secondary")
@@ -314,21 +315,26 @@ def _epoch_runner(cfg: Config, params: nav.NavFilterParams, tl: Timeline, C: int
     """``run(fs, chunk) -> RunOutput`` over :mod:`jaxslam.filters.nav_epochs` (equal to
     ``_run_chunk`` with the deferred ESKF): epoch length, flush rows and records per epoch are
     the largest any of the mission's chunks needs (a first pass over the chunks' layouts, one
-    chunk at a time), epochs per chunk padded to a power of two, so a mission's chunks share a
-    handful of compilations."""
+    chunk at a time), and so are the epochs per chunk (rounded up to a multiple of
+    ``EPOCH_MULTIPLE``): every chunk of a mission, the short last one included, runs one
+    compiled shape, and missions logged at the same rates share it. (Padding to a power of two
+    instead, as before, traced and compiled the engine twice per mission - 2-3 s each - and ran
+    a full chunk, 513 epochs at 5 Hz, as 1024.)"""
     from jaxslam.filters import nav_epochs
 
     kw = dict(interval_s=cfg.filter.covariance_interval_s, mode=params.mode, yaw_aiding=params.yaw_aiding)
-    shape = dict(epoch_len=1, n_segments=1, n_records=1)
+    shape = dict(epoch_len=1, n_segments=1, n_records=1, n_epochs=1)
     for s in range(0, tl.shape[0], C):
         lay = nav_epochs.build_epoch_layout(_pad_blocks(tl.arrays(s, s + C), C), **kw)
         shape = dict(epoch_len=max(shape["epoch_len"], int(lay.dt.shape[1])),
                      n_segments=max(shape["n_segments"], lay.n_segments),
-                     n_records=max(shape["n_records"], int(lay.rec_x.shape[1])))
+                     n_records=max(shape["n_records"], int(lay.rec_x.shape[1])),
+                     n_epochs=max(shape["n_epochs"], int(lay.dt.shape[0])))
         del lay
+    shape["n_epochs"] = -(-shape["n_epochs"] // EPOCH_MULTIPLE) * EPOCH_MULTIPLE
 
     def run(fs, chunk):
-        lay = nav_epochs.build_epoch_layout(_pad_blocks(chunk, C), **kw, **shape, pow2_epochs=True)
+        lay = nav_epochs.build_epoch_layout(_pad_blocks(chunk, C), **kw, **shape)
         return _run_epochs_chunk(params, fs, lay)
 
     return run

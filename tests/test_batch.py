@@ -218,3 +218,33 @@ def test_killed_run_leaves_no_mission_marked_done(missions, tmp_path):
     res = run_batch([m0], out, CFG, cache_dir=missions["cache"], progress=False)
     assert res.records[0]["status"] == "ok" and res.records[0]["skipped"] is False
     assert sorted(p.name for p in out.iterdir()) == ["index.csv", "index.html", "index.json", "m0"]
+
+
+def _child_thread_env() -> dict:
+    from jaxslam.batch.runner import THREAD_VARIABLES
+
+    return {k: os.environ.get(k) for k in THREAD_VARIABLES}
+
+
+def test_spawned_workers_get_one_share_of_the_native_thread_pools(monkeypatch):
+    """Workers of a pool get BLAS / OpenMP thread pools of cpus // workers (the variables are read
+    when the libraries load, so they must be in the environment the workers are spawned with);
+    a value the user set is kept; the driver's environment is restored afterwards."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    from jaxslam.batch.runner import THREAD_VARIABLES, _cpu_count, worker_thread_env
+
+    for k in THREAD_VARIABLES:
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "7")  # the user's choice wins
+    share = str(max(1, _cpu_count() // 2))
+    with worker_thread_env(2) as env:
+        with cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as pool:
+            child = pool.submit(_child_thread_env).result(timeout=120)
+    expected = {k: ("7" if k == "MKL_NUM_THREADS" else share) for k in THREAD_VARIABLES}
+    assert env == expected
+    assert child == expected
+    assert _child_thread_env() == {k: ("7" if k == "MKL_NUM_THREADS" else None) for k in THREAD_VARIABLES}
+    with worker_thread_env(64):  # more workers than CPUs: one thread each, never zero
+        assert os.environ["OPENBLAS_NUM_THREADS"] == "1"

@@ -226,7 +226,7 @@ def test_run_filter_engines_agree():
     """``pipeline.run_filter`` with ``filter.eskf_engine`` "epochs" (the default) and "slots" on a
     40 s mission with a GNSS dropout, in several chunks (so the carried state, the per-chunk
     layouts with the mission's fixed epoch shape and the padded last chunk are exercised):
-    the solutions agree field by field."""
+    the solutions agree field by field, and the chunks share one compilation."""
     sc, res = truth_run(duration_s=40.0, static_s=10.0, seed=5)
     log = noisy_log(sc, res, seed=6)
     t0 = log.imu.stamp_ns[0]
@@ -237,11 +237,16 @@ def test_run_filter_engines_agree():
     log = dataclasses.replace(log, gnss=g)
     base = Config(filter=dataclasses.replace(FilterConfig(), type="eskf"))
     sols = {}
+    pipeline._run_epochs_chunk.clear_cache()
     for engine in ("epochs", "slots"):
         cfg = dataclasses.replace(base, filter=dataclasses.replace(base.filter, eskf_engine=engine))
         sols[engine] = pipeline.run_filter(log, cfg, filter_type="eskf", progress=False, chunk_blocks=64)
     a, b = sols["epochs"], sols["slots"]
     assert a.stamp_ns.size > 3 * 64  # several chunks
+    assert a.stamp_ns.size % 64 != 1  # the last chunk is short
+    # every chunk, the short last one included, runs one compiled shape (epochs per chunk: the
+    # mission's largest, rounded up to EPOCH_MULTIPLE; a power of two per chunk compiled twice)
+    assert pipeline._run_epochs_chunk._cache_size() == 1
     np.testing.assert_array_equal(a.stamp_ns, b.stamp_ns)
     for name in ("p_ned", "v_ned", "q_ned_frd", "accel_bias", "gyro_bias", "P"):
         _close(getattr(a, name), getattr(b, name), name)

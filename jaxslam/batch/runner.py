@@ -22,6 +22,8 @@ after every finished mission, so an interrupted batch leaves a valid index of wh
   (:func:`enable_compilation_cache`, default folder :func:`default_cache_dir`); with the
   pipeline's fixed chunk shapes a mission of any length reuses the compiled chunk, and a new
   worker process loads it from the cache instead of compiling.
+* **No oversubscription**: spawned workers get native thread pools (BLAS, OpenMP) of
+  ``cpus // workers`` threads each unless the environment sets them (:func:`worker_thread_env`).
 
 Ray (optional extra ``jaxslam[ray]``): ``ray="auto"`` starts a private local runtime with
 ``num_cpus=workers`` and its temporary files under ``/tmp/jaxslam-ray-<uid>`` (never the home
@@ -59,6 +61,7 @@ __all__ = [
     "process_task",
     "is_done",
     "run_batch",
+    "worker_thread_env",
 ]
 
 log = logging.getLogger("jaxslam.batch")
@@ -585,7 +588,42 @@ def run_batch(
     return BatchResult(records=done, outdir=out, seconds=time.perf_counter() - t_start)
 
 
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS")
+"""Thread-pool sizes of the native libraries (OpenMP, OpenBLAS - numpy's, cvxopt's -, MKL, BLIS),
+read once when a library loads: :func:`worker_thread_env` sets them for spawned workers."""
+
+
+def _cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+@contextlib.contextmanager
+def worker_thread_env(workers: int):
+    """While the block runs (the worker pool's lifetime: workers are spawned lazily), give every
+    :data:`THREAD_VARIABLES` the driver's environment does not set the value
+    ``max(1, cpus // workers)``, so that ``workers`` processes each with a BLAS / OpenMP pool as
+    large as the machine do not oversubscribe it (spinning idle BLAS threads of one worker take
+    the core the other one computes on). Values the user set are kept. Restored afterwards."""
+    n = str(max(1, _cpu_count() // max(1, workers)))
+    added = [k for k in THREAD_VARIABLES if k not in os.environ]
+    for k in added:
+        os.environ[k] = n
+    try:
+        yield {k: os.environ[k] for k in THREAD_VARIABLES}
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
 def _run_pool(tasks, todo, finish, workers: int, cache: Optional[str]) -> None:
+    with worker_thread_env(workers):
+        _run_pool_inner(tasks, todo, finish, workers, cache)
+
+
+def _run_pool_inner(tasks, todo, finish, workers: int, cache: Optional[str]) -> None:
     import concurrent.futures as cf
     import multiprocessing as mp
     from concurrent.futures.process import BrokenProcessPool
