@@ -3,6 +3,7 @@ with a derivative-free optimiser (scipy Nelder-Mead on the same objective) in th
 
     python benchmarks/bench_tuning.py            # 10 min and 1 h of 200 Hz IMU + 5 Hz dual GNSS
     python benchmarks/bench_tuning.py --smoke    # 30 s mission (well under 2 minutes)
+    python benchmarks/bench_tuning.py --minutes 60 --no-reverse   # the 1-hour target alone
 
 Problem: the four GNSS sigmas (two antennas, horizontal / vertical) started 3-10x off, ESKF,
 innovation NLL (scaled by the measurement count). Gradient-based: optimistix BFGS and Fisher
@@ -119,12 +120,15 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--smoke", action="store_true", help="one 30 s mission (well under 2 minutes)")
+    ap.add_argument("--minutes", type=float, nargs="+", metavar="MIN",
+                    help="mission lengths (default 10 60); Nelder-Mead on missions of at most 10 minutes")
+    ap.add_argument("--no-reverse", action="store_true", help="skip the reverse-mode gradient timing")
     args = ap.parse_args(argv)
     logging.getLogger("jaxslam").setLevel(logging.ERROR)
     if args.smoke:
         rows = [bench(30.0, True, 400, reverse=False)]
     else:
-        rows = [bench(600.0, True, 2000), bench(3600.0, False, 0)]
+        rows = [bench(m * 60.0, m <= 10.0, 2000, reverse=not args.no_reverse) for m in (args.minutes or [10.0, 60.0])]
     table(
         rows,
         [

@@ -4,6 +4,7 @@ Cholesky-log parameterisation of full covariances."""
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,6 +93,36 @@ def test_objective_gradients_match_finite_differences(truth, kind):
         # the data barely inform (their finite difference is rounding-limited)
         rel = abs(g[i] - fd) / max(abs(fd), 1e-4 * scale / steps[i])
         assert rel < 1e-6, (kind, ts.labels()[i], g[i], fd, rel)
+
+
+@pytest.mark.parametrize("kind", ["nll", "nis"])
+def test_epoch_engine_objective_equals_the_per_sample_scan(truth, kind):
+    """The objectives run the ESKF by the epoch engine (``filter.eskf_engine: epochs``, as
+    ``jaxslam reprocess`` does) or by the per-IMU-sample scan (``slots``): same value and same
+    gradients (forward mode, and reverse mode through the checkpointed epochs) for a parameter
+    of every kind, time offset and lever arm included (they enter through the epoch's update
+    slot)."""
+    sc, res = truth
+    logs = [noisy_log(sc, res, 21)]
+    ts = TunableSet.from_keys(GRAD_KEYS)
+    out = {}
+    for engine in ("epochs", "slots"):
+        cfg = Config()
+        cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, eskf_engine=engine))
+        pb = ob.make_problem(logs, cfg, ts, "eskf", kind)
+        assert (pb.missions[0].layout is not None) == (engine == "epochs")
+        u = jnp.asarray(ts.initial(cfg) + np.r_[0.3, -0.4, 0.5, 0.02, -0.03, 0.01, 0.1, 1e-4, -1e-4, 5e-5])
+        v, g = ob.value_and_grad(u, pb)
+        gr = None
+        if engine == "epochs" and kind == "nll":  # reverse mode through the checkpointed epochs
+            gr = np.asarray(eqx.filter_jit(jax.grad(ob.objective))(u, pb))
+        out[engine] = (float(v), np.asarray(g), gr)
+    (va, ga, ra), (vb, gb, _) = out["epochs"], out["slots"]
+    assert abs(va - vb) <= 1e-9 * abs(vb), (va, vb)
+    scale = np.max(np.abs(gb))
+    np.testing.assert_allclose(ga, gb, rtol=1e-7, atol=1e-9 * scale)
+    if ra is not None:
+        np.testing.assert_allclose(ra, ga, rtol=1e-9, atol=1e-11 * scale)  # reverse = forward mode
 
 
 def test_tune_recovers_gnss_sigmas_and_nis_in_band(truth):

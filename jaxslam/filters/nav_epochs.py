@@ -548,11 +548,15 @@ def _unpack_epoch(rows: tuple[Array, Array], M: int, A: int, J: int) -> dict[str
     return ep
 
 
-def run_epochs(params: nav.NavFilterParams, fs0: FilterState, layout: EpochLayout, unroll: int = 1) -> nav.RunOutput:
+def run_epochs(
+    params: nav.NavFilterParams, fs0: FilterState, layout: EpochLayout, unroll: int = 1, checkpoint: bool = False
+) -> nav.RunOutput:
     """The deferred-covariance ESKF over an :class:`EpochLayout`: equal to
     ``nav.run(core, params, fs0, arrays)`` for ``core = pipeline.make_core("eskf", cfg)`` with
     ``covariance_interval_s = layout.interval_s`` (pure, jit-able; ``fs0.pending`` must hold
-    ``pending_t0`` of the layout). unroll: epochs per iteration of the scan."""
+    ``pending_t0`` of the layout). unroll: epochs per iteration of the scan; checkpoint:
+    rematerialise each epoch in reverse mode (``jax.checkpoint`` of the scan body: reverse-mode
+    memory is then the carried state per epoch, ~2 kB, instead of every intermediate)."""
     yaw = bool(getattr(params, "yaw_aiding", False))
     if params.mode != layout.mode or yaw != layout.yaw_aiding:
         raise ValueError(f"layout built for mode {layout.mode!r} (yaw aiding {layout.yaw_aiding}), "
@@ -604,7 +608,8 @@ def run_epochs(params: nav.NavFilterParams, fs0: FilterState, layout: EpochLayou
         rec = jnp.where(ep["rec_post"][:, None], post_flat[None], pre)
         return fs_post, jnp.concatenate([rec.reshape(-1), nav._pack_diag(diags)])
 
-    _, out = jax.lax.scan(epoch, fs0, _pack_epochs(layout), unroll=unroll)
+    body = jax.checkpoint(epoch) if checkpoint else epoch
+    _, out = jax.lax.scan(body, fs0, _pack_epochs(layout), unroll=unroll)
     n_rec = 21 + 225
     rec = out[:, : J * n_rec].reshape(-1, n_rec)
     pdiag = out[:, J * n_rec :]

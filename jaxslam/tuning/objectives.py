@@ -10,6 +10,12 @@
   component terms separate horizontal from vertical sigmas, which the total NIS alone cannot).
   The log makes over- and under-confidence symmetric, the square makes it smooth.
 
+The filter is the one ``jaxslam reprocess`` runs: for the deferred-covariance ESKF with
+``filter.eskf_engine: epochs`` (the default) the epoch engine of :mod:`jaxslam.filters.nav_epochs`
+(one scan step per GNSS epoch, checkpointed per epoch for reverse mode; the same filter as the
+per-IMU-sample scan to ~1e-11, ~3x faster, and so are its derivatives), else ``nav.run`` over the
+timeline (checkpointed scan).
+
 Several missions share one ``u``: the objective is the sum over missions (one configuration
 fitted to a fleet's logs). Gating is switched off (gate = inf) so the objectives are smooth.
 
@@ -42,7 +48,7 @@ from jaxtyping import Array, Float
 
 from jaxslam import pipeline
 from jaxslam.config import Config
-from jaxslam.filters import nav
+from jaxslam.filters import nav, nav_epochs
 from jaxslam.filters.eskf import FilterState
 from jaxslam.measurements import MissionLog
 from jaxslam.tuning.params import TunableSet
@@ -63,15 +69,19 @@ __all__ = [
     "OBJECTIVES",
     "n_measurements",
     "scaled",
+    "uses_epoch_engine",
 ]
 
 OBJECTIVES = ("nll", "nis")
 
 
 class MissionData(eqx.Module):
-    """One prepared mission (pytree): timeline arrays, filter parameters from the configuration
-    (gating off), initial state and initial sigmas (15,); per measurement stream its degrees
-    of freedom and name (``gnss_primary``, ``gnss_secondary`` or ``gnss_heading``)."""
+    """One prepared mission (pytree): the filter's input (``layout``, the GNSS epochs of
+    :func:`jaxslam.filters.nav_epochs.build_epoch_layout`, for the epoch-engine ESKF; else
+    ``arrays``, the dense timeline arrays of ``nav.run``; with a layout ``arrays`` holds ``has``
+    only), filter parameters from the configuration (gating off), initial state and initial
+    sigmas (15,); per measurement stream its degrees of freedom and name (``gnss_primary``,
+    ``gnss_secondary`` or ``gnss_heading``)."""
 
     arrays: dict
     params: nav.NavFilterParams
@@ -79,6 +89,7 @@ class MissionData(eqx.Module):
     sigmas0: Float[Array, "15"]
     dofs: tuple[int, ...] = eqx.field(static=True)
     streams: tuple[str, ...] = eqx.field(static=True, default=())
+    layout: Optional[nav_epochs.EpochLayout] = None
 
 
 class Problem(eqx.Module):
@@ -108,7 +119,14 @@ def mission_data(log: MissionLog, cfg: Config, core: nav.FilterCore) -> MissionD
         jnp.asarray(cfg.imu.initial_gyro_bias, dtype=float),
         deferred=deferred,
     )
-    arrays = {k: jnp.asarray(v) for k, v in prep.timeline.arrays().items()}
+    layout = None
+    if uses_epoch_engine(cfg, core):
+        layout = nav_epochs.build_epoch_layout(
+            prep.timeline.arrays(), interval_s=cfg.filter.covariance_interval_s, mode=params.mode,
+            yaw_aiding=params.yaw_aiding)
+        arrays = {"has": jnp.asarray(prep.timeline.has)}
+    else:
+        arrays = {k: jnp.asarray(v) for k, v in prep.timeline.arrays().items()}
     if cfg.gnss.mode == "position_heading":
         dofs, streams = (3, 1), (prep.roles[0], "gnss_heading")
     else:
@@ -122,7 +140,14 @@ def mission_data(log: MissionLog, cfg: Config, core: nav.FilterCore) -> MissionD
         sigmas0=jnp.asarray(prep.alignment.sigmas, dtype=float),
         dofs=dofs,
         streams=streams,
+        layout=layout,
     )
+
+
+def uses_epoch_engine(cfg: Config, core: nav.FilterCore) -> bool:
+    """Whether the objectives run ``core`` by the epoch engine (as ``pipeline.run_filter`` does):
+    the deferred-covariance ESKF with ``filter.eskf_engine == "epochs"``."""
+    return core.name == "eskf" and cfg.filter.eskf_engine == "epochs" and core.flush is not nav._identity
 
 
 def make_problem(
@@ -149,6 +174,8 @@ def run_mission(problem: Problem, m: MissionData, u: Float[Array, " n"]) -> nav.
     params, ba, bg, s = problem.tunable.apply(m.params, m.fs0.x.ba, m.fs0.x.bg, m.sigmas0, phys)
     x0 = dataclasses.replace(m.fs0.x, ba=ba, bg=bg)
     fs0 = dataclasses.replace(m.fs0, x=x0, P=jnp.diag(s**2))
+    if m.layout is not None:
+        return nav_epochs.run_epochs(params, fs0, m.layout, checkpoint=True)
     return nav.run(problem.core, params, fs0, m.arrays, checkpoint=True)
 
 
