@@ -245,7 +245,7 @@ def _batches(work: Path, batch_n: int, lengths: list[float]) -> int:
         # m the others, 1 worker takes F + (n-1) m, 2 workers F + (n/2-1) m plus their start-up
         f, m = brows[1]["first_mission_s"], brows[1]["other_missions_mean_s"]
         bound = (f + (batch_n - 1) * m) / (f + (batch_n / 2 - 1) * m)
-        print(f"speed-up 2 workers vs 1 (warm cache, {batch_s / 60:.0f}-min missions): {speedup:.2f}x "
+        print(f"speed-up 2 workers vs 1 (warm cache, {batch_s:.0f}-s missions): {speedup:.2f}x "
               f"(target >= 1.8 on 2 free cores; bound from the 1-worker run's first {f:.1f} s and other "
               f"missions {m:.1f} s, without the workers' start-up: {bound:.2f}x)")
         emit({"bench": "batch_speedup", "mission_s": batch_s, "speedup_2_vs_1": speedup, "bound": bound})
