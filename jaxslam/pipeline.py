@@ -41,6 +41,7 @@ __all__ = [
     "make_core",
     "mounted_imu",
     "run_filter",
+    "uses_epoch_engine",
     "CHUNK_BLOCKS",
 ]
 
@@ -311,6 +312,13 @@ def _run_epochs_chunk(params, fs0, layout):
     return nav_epochs.run_epochs(params, fs0, layout)
 
 
+def uses_epoch_engine(cfg: Config, core: nav.FilterCore) -> bool:
+    """Whether ``core`` runs by the epoch engine of :mod:`jaxslam.filters.nav_epochs` (in
+    :func:`run_filter` and the tuning objectives): the deferred-covariance ESKF with
+    ``filter.eskf_engine == "epochs"``."""
+    return core.name == "eskf" and cfg.filter.eskf_engine == "epochs" and core.flush is not nav._identity
+
+
 def _epoch_runner(cfg: Config, params: nav.NavFilterParams, tl: Timeline, C: int):
     """``run(fs, chunk) -> RunOutput`` over :mod:`jaxslam.filters.nav_epochs` (equal to
     ``_run_chunk`` with the deferred ESKF): epoch length, flush rows and records per epoch are
@@ -392,8 +400,7 @@ def run_filter(
         bar = tqdm(
             total=n_blocks, desc=f"{ftype} {log.source}", unit="epoch", leave=False, disable=None
         )
-    epochs = ftype == "eskf" and cfg.filter.eskf_engine == "epochs" and core.flush is not nav._identity
-    run_epochs = _epoch_runner(cfg, params, tl, C) if epochs else None
+    run_epochs = _epoch_runner(cfg, params, tl, C) if uses_epoch_engine(cfg, core) else None
     for s in range(0, n_blocks, C):
         chunk = tl.arrays(s, s + C)  # dense for this chunk only
         m = chunk["dt"].shape[0]

@@ -159,7 +159,6 @@ def build_epoch_layout(
     yaw_aiding: bool = False,
     n_segments: int | None = None,
     n_records: int | None = None,
-    pow2_epochs: bool = False,
 ) -> EpochLayout:
     """Regroup :meth:`Timeline.arrays` (leading axes (B, K)) into GNSS epochs (host, numpy).
 
@@ -170,8 +169,7 @@ def build_epoch_layout(
     of the initial state the layout will be run from (0 for ``initial_filter_state`` and for
     every block-end state); yaw_aiding: ``NavFilterParams.yaw_aiding`` (the last stream is AHRS
     yaw); n_segments, n_records: at least this many flush rows S and block records J per epoch
-    (their shapes, so that chunks of one mission share a compilation); pow2_epochs: pad E to a
-    power of two (with ``n_epochs`` None).
+    (their shapes, so that chunks of one mission share a compilation).
     """
     if not interval_s > 0.0:
         raise ValueError("the epoch layout needs the deferred-covariance ESKF (interval_s > 0)")
@@ -214,8 +212,6 @@ def build_epoch_layout(
         pieces += list(zip(cuts[:-1], cuts[1:]))
     E_need = len(pieces)
     E = E_need if n_epochs is None else int(n_epochs)
-    if n_epochs is None and pow2_epochs:
-        E = 1 << max(E_need - 1, 0).bit_length()
     if E < E_need:
         raise ValueError(f"n_epochs {E} is smaller than the {E_need} epochs the timeline needs")
 

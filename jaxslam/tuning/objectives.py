@@ -69,7 +69,6 @@ __all__ = [
     "OBJECTIVES",
     "n_measurements",
     "scaled",
-    "uses_epoch_engine",
 ]
 
 OBJECTIVES = ("nll", "nis")
@@ -119,14 +118,14 @@ def mission_data(log: MissionLog, cfg: Config, core: nav.FilterCore) -> MissionD
         jnp.asarray(cfg.imu.initial_gyro_bias, dtype=float),
         deferred=deferred,
     )
+    dense = prep.timeline.arrays()
     layout = None
-    if uses_epoch_engine(cfg, core):
+    if pipeline.uses_epoch_engine(cfg, core):
         layout = nav_epochs.build_epoch_layout(
-            prep.timeline.arrays(), interval_s=cfg.filter.covariance_interval_s, mode=params.mode,
-            yaw_aiding=params.yaw_aiding)
-        arrays = {"has": jnp.asarray(prep.timeline.has)}
+            dense, interval_s=cfg.filter.covariance_interval_s, mode=params.mode, yaw_aiding=params.yaw_aiding)
+        arrays = {"has": jnp.asarray(dense["has"])}
     else:
-        arrays = {k: jnp.asarray(v) for k, v in prep.timeline.arrays().items()}
+        arrays = {k: jnp.asarray(v) for k, v in dense.items()}
     if cfg.gnss.mode == "position_heading":
         dofs, streams = (3, 1), (prep.roles[0], "gnss_heading")
     else:
@@ -142,12 +141,6 @@ def mission_data(log: MissionLog, cfg: Config, core: nav.FilterCore) -> MissionD
         streams=streams,
         layout=layout,
     )
-
-
-def uses_epoch_engine(cfg: Config, core: nav.FilterCore) -> bool:
-    """Whether the objectives run ``core`` by the epoch engine (as ``pipeline.run_filter`` does):
-    the deferred-covariance ESKF with ``filter.eskf_engine == "epochs"``."""
-    return core.name == "eskf" and cfg.filter.eskf_engine == "epochs" and core.flush is not nav._identity
 
 
 def make_problem(
