@@ -9,7 +9,9 @@ Problem: the four GNSS sigmas (two antennas, horizontal / vertical) started 3-10
 innovation NLL (scaled by the measurement count). Gradient-based: optimistix BFGS and Fisher
 scoring (the default of ``jaxslam tune`` for the NLL). Baseline: scipy Nelder-Mead (adaptive)
 from the same start on the same jitted objective, to the same objective tolerance. Reported: wall seconds (best of 3 for forward / gradient, after compile),
-evaluations, final objective of each, and the ratios. The gradient is forward mode (one tangent per
+evaluations, final objective of each, and the ratios; and the whole ``jaxslam tune`` fit
+(``optimize.fit``: NIS before / after, Fisher scoring with its warm start on the first 10 minutes of
+missions over 20 minutes, Laplace 1-sigma), warm, with its first-call time. BFGS is skipped on missions over 10 minutes unless ``--bfgs``. The gradient is forward mode (one tangent per
 parameter, with the Fisher information from the same pass); the full run also times reverse mode
 through the checkpointed scan for comparison. Nelder-Mead is run on the shortest
 mission only in full mode (on 1 h it would take hours); the ratio is stated for that mission.
@@ -64,7 +66,12 @@ def _reverse_vg(u, pb):
     return jax.value_and_grad(ob.objective)(u, pb)
 
 
-def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = True) -> dict:
+def _fit(log, cfg):
+    """``jaxslam tune``'s fit (Fisher scoring, warm start on long missions, Laplace 1-sigma)."""
+    return optimize.fit([log], cfg, KEYS, filter_type="eskf", objective="nll")
+
+
+def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = True, bfgs: bool = True) -> dict:
     sc = SimScenario(duration_s=duration_s, static_s=5.0, survey=SurveyGeometry(leg_length_m=60.0))
     t0 = time.perf_counter()
     log = simulate_mission(sc, seed=1)
@@ -78,12 +85,22 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
     rev = None
     if reverse:  # the same gradient by reverse mode through the checkpointed scan
         rev, _, _ = best_of(eqx.filter_jit(_reverse_vg), u0, pb, k=3, warmup=1)
-    r = optimize.minimize(ob.objective_fwdgrad, u0, pb, "bfgs", tol=1e-6, maxiter=200)
-    # a second run: the tuning time without compilation
-    r = optimize.minimize(ob.objective_fwdgrad, u0, pb, "bfgs", tol=1e-6, maxiter=200)
+    r = None
+    if bfgs:
+        r = optimize.minimize(ob.objective_fwdgrad, u0, pb, "bfgs", tol=1e-6, maxiter=200)
+        # a second run: the tuning time without compilation
+        r = optimize.minimize(ob.objective_fwdgrad, u0, pb, "bfgs", tol=1e-6, maxiter=200)
     # Fisher scoring (fit's default for the NLL), also warm
+    # compile the unscaled problem's pass first (scale is static), at another point (the last
+    # evaluation is memoised): the scoring time is then after compilation
+    jax.block_until_ready(ob.value_grad_fisher(u0 + 1e-3, dataclasses.replace(pb, scale=1.0)))
     sc_r = optimize.minimize_scoring(pb, [u0], tol=1e-6)
-    sc_r = optimize.minimize_scoring(pb, [u0], tol=1e-6)
+    # the whole `jaxslam tune` fit: objective and NIS before / after, scoring (warm start on the
+    # first 10 min when the mission is longer than 20 min), Laplace 1-sigma; first call compiles
+    t0 = time.perf_counter()
+    _fit(log, cfg)
+    fit_first = time.perf_counter() - t0
+    fr = _fit(log, cfg)
     rec = {
         "bench": "tuning",
         "duration_s": duration_s,
@@ -94,18 +111,26 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
         "gradient_over_forward": grad / fwd,
         "reverse_gradient_s": rev,
         "reverse_over_forward": None if rev is None else rev / fwd,
-        "bfgs_s": r.seconds,
-        "bfgs_evals": r.n_eval,
-        "bfgs_fun": r.fun,
-        "bfgs_converged": r.converged,
-        "fitted": np.exp(r.x).tolist(),
+        "bfgs_s": None if r is None else r.seconds,
+        "bfgs_evals": None if r is None else r.n_eval,
+        "bfgs_fun": None if r is None else r.fun,
+        "bfgs_converged": None if r is None else r.converged,
+        "fitted": None if r is None else np.exp(r.x).tolist(),
         "scoring_s": sc_r.seconds,
         "scoring_evals": sc_r.n_eval,
         "scoring_converged": sc_r.converged,
         "scoring_fitted": np.exp(sc_r.x).tolist(),
-        "bfgs_over_scoring_seconds": r.seconds / sc_r.seconds,
+        "bfgs_over_scoring_seconds": None if r is None else r.seconds / sc_r.seconds,
+        "fit_s": fr.seconds,
+        "fit_first_call_s": fit_first,
+        "fit_evals": fr.opt.n_eval + sum(st["evaluations"] for st in fr.opt.stages),
+        "fit_warm_start_evals": sum(st["evaluations"] for st in fr.opt.stages),
+        "fit_converged": fr.opt.converged,
+        "fit_fitted": fr.fitted.tolist(),
+        "fit_sigma": fr.sigma.tolist(),
+        "fit_in_band": {k: v["in_band"] for k, v in fr.nis_after.items()},
     }
-    if nelder_mead:
+    if nelder_mead and r is not None:
         nm = optimize.minimize(ob.objective, u0, pb, "nelder-mead", tol=1e-6, maxiter=nm_maxfev // 2)
         rec.update(
             nm_s=nm.seconds, nm_evals=nm.n_eval, nm_fun=nm.fun, nm_converged=nm.converged,
@@ -123,12 +148,14 @@ def main(argv=None) -> None:
     ap.add_argument("--minutes", type=float, nargs="+", metavar="MIN",
                     help="mission lengths (default 10 60); Nelder-Mead on missions of at most 10 minutes")
     ap.add_argument("--no-reverse", action="store_true", help="skip the reverse-mode gradient timing")
+    ap.add_argument("--bfgs", action="store_true", help="also BFGS on missions over 10 minutes (> 10 min per fit on 1 h)")
     args = ap.parse_args(argv)
     logging.getLogger("jaxslam").setLevel(logging.ERROR)
     if args.smoke:
         rows = [bench(30.0, True, 400, reverse=False)]
     else:
-        rows = [bench(m * 60.0, m <= 10.0, 2000, reverse=not args.no_reverse) for m in (args.minutes or [10.0, 60.0])]
+        rows = [bench(m * 60.0, m <= 10.0, 2000, reverse=not args.no_reverse, bfgs=m <= 10.0 or args.bfgs)
+                for m in (args.minutes or [10.0, 60.0])]
     table(
         rows,
         [
@@ -136,7 +163,8 @@ def main(argv=None) -> None:
             ("gradient_over_forward", "grad/fwd"), ("reverse_over_forward", "rev grad/fwd"), ("bfgs_s", "BFGS s"), ("bfgs_evals", "BFGS evals"),
             ("scoring_s", "scoring s"), ("scoring_evals", "scoring evals"), ("bfgs_over_scoring_seconds", "BFGS/scoring s"),
             ("nm_s", "NM s"), ("nm_evals", "NM evals"), ("nm_over_bfgs_seconds", "NM/BFGS s"),
-            ("nm_over_scoring_seconds", "NM/scoring s"),
+            ("nm_over_scoring_seconds", "NM/scoring s"), ("fit_s", "fit s"), ("fit_evals", "fit evals"),
+            ("fit_warm_start_evals", "warm-start evals"),
         ],
         title="tuning: gradient-based (Fisher scoring, optimistix BFGS) vs derivative-free (scipy Nelder-Mead)",
     )

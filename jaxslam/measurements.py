@@ -106,3 +106,32 @@ class MissionLog:
     counts: dict[str, dict[str, int]] = dataclasses.field(default_factory=dict)
     origin_lla: Optional[np.ndarray] = None
     truth: Optional[Truth] = None
+
+    def head(self, seconds: float) -> "MissionLog":
+        """The first ``seconds`` of the mission (IMU samples, fixes and truth stamped within
+        ``seconds`` of the first IMU stamp; the same ``origin_lla`` and counts), e.g. for a
+        cheap first fit of long missions (:func:`jaxslam.tuning.optimize.fit`)."""
+        if self.imu.n == 0:
+            return self
+        end = int(self.imu.stamp_ns[0]) + int(round(seconds * 1e9))
+
+        def cut(obj, stamp):
+            k = int(np.searchsorted(stamp, end, side="right"))
+            fields = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+            return dataclasses.replace(
+                obj, **{n: v[:k] for n, v in fields.items() if isinstance(v, np.ndarray) and v.shape[:1] == stamp.shape}
+            )
+
+        return dataclasses.replace(
+            self,
+            imu=cut(self.imu, self.imu.stamp_ns),
+            gnss={r: cut(f, f.stamp_ns) for r, f in self.gnss.items()},
+            truth=None if self.truth is None else cut(self.truth, self.truth.stamp_ns),
+        )
+
+    @property
+    def duration_s(self) -> float:
+        """Seconds from the first to the last IMU sample (0 without samples)."""
+        if self.imu.n < 2:
+            return 0.0
+        return float(self.imu.stamp_ns[-1] - self.imu.stamp_ns[0]) * 1e-9

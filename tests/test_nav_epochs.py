@@ -105,7 +105,31 @@ def _run_both(log, cfg, pad_blocks=0, epoch_len=None, yaw=False):
         arrays, cfg.filter.covariance_interval_s, params.mode, n_epochs=lay.dt.shape[0] + 3, **kw
     )
     fast = jax.jit(nav_epochs.run_epochs)(params, fs0, lay)
+    _assert_diagnostics_only_run(params, fs0, lay, fast)
     return fast, ref, lay, arrays
+
+
+def _assert_diagnostics_only_run(params, fs0, lay, full: nav.RunOutput):
+    """``run_epochs(records=False)`` (what the tuning objectives run): per epoch the diagnostics
+    of the full run's update slot (zeros and ``attempted`` False for epochs without one), the
+    same total log-likelihood and final state, no block states."""
+    lean = jax.jit(nav_epochs.run_epochs, static_argnames="records")(params, fs0, lay, records=False)
+    assert lean.states is None
+    slot = np.asarray(lay.diag_slot)
+    real = slot < lay.B * lay.K
+    assert real.sum() > 10 and (~real).any()  # both kinds of epochs occur
+    for j, (dl, df) in enumerate(zip(lean.diag, full.diag)):
+        for name in ("innovation", "S", "nis", "loglik", "accepted", "attempted"):
+            a = np.asarray(getattr(dl, name))
+            b = np.asarray(getattr(df, name)).reshape((lay.B * lay.K,) + a.shape[1:])
+            _close(a[real], b[slot[real]], f"lean diag[{j}].{name} at update epochs")
+            if a.dtype == bool:
+                assert not a[~real].any(), f"lean diag[{j}].{name} set on an epoch without update"
+        assert int(np.sum(np.asarray(dl.attempted))) == int(np.sum(np.asarray(df.attempted)))
+    _close(lean.loglik, full.loglik, "lean loglik")
+    for name in ("R", "v", "p", "ba", "bg"):
+        _close(getattr(lean.final.x, name), getattr(full.final.x, name), f"lean final.x.{name}")
+    _close(lean.final.P, full.final.P, "lean final.P")
 
 
 def test_positions_dropout_offset_stamps_gating_padding(scenario):

@@ -154,6 +154,17 @@ def test_tune_recovers_gnss_sigmas_and_nis_in_band(truth):
     np.testing.assert_allclose(np.exp(b.x), r.fitted, rtol=2e-3)
     assert b.fun == pytest.approx(r.objective_after * pb.scale, rel=1e-7)
     print("bfgs evaluations", b.n_eval)
+    # warm start (what fit does on missions over 20 min): scoring on the first 15 s, then on the
+    # whole 40 s from there: the whole mission's optimum, with fewer whole-mission evaluations
+    w = optimize.fit([log], start, SIGMA_KEYS, maxiter=100, warm_start_s=15.0)
+    assert w.opt.converged and len(w.opt.stages) == 1, w.opt.message
+    st = w.opt.stages[0]
+    assert st["converged"] and st["evaluations"] >= 3
+    print("warm start: head evaluations", st["evaluations"], "whole-mission evaluations", w.opt.n_eval)
+    assert w.opt.n_eval < r.opt.n_eval
+    np.testing.assert_allclose(w.fitted, r.fitted, rtol=1e-3)  # both within 1e-3 sigma-ish of the optimum
+    assert w.objective_after == pytest.approx(r.objective_after, abs=1e-4)  # nats
+    np.testing.assert_allclose(w.sigma, r.sigma, rtol=1e-2)
 
 
 def _quadratic(u, args):
@@ -341,3 +352,4 @@ def test_hessian_sigma_matches_monte_carlo_spread():
     # and the fits are unbiased: the mean over the missions within 3 standard errors of truth
     truth = np.asarray(ts.physical_flat(jnp.asarray(u0)))
     assert np.all(np.abs(X.mean(axis=0) - truth) < 3 * spread / np.sqrt(MC_RUNS)), (X.mean(axis=0), truth)
+

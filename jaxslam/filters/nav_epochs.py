@@ -545,14 +545,23 @@ def _unpack_epoch(rows: tuple[Array, Array], M: int, A: int, J: int) -> dict[str
 
 
 def run_epochs(
-    params: nav.NavFilterParams, fs0: FilterState, layout: EpochLayout, unroll: int = 1, checkpoint: bool = False
+    params: nav.NavFilterParams,
+    fs0: FilterState,
+    layout: EpochLayout,
+    unroll: int = 1,
+    checkpoint: bool = False,
+    records: bool = True,
 ) -> nav.RunOutput:
     """The deferred-covariance ESKF over an :class:`EpochLayout`: equal to
     ``nav.run(core, params, fs0, arrays)`` for ``core = pipeline.make_core("eskf", cfg)`` with
     ``covariance_interval_s = layout.interval_s`` (pure, jit-able; ``fs0.pending`` must hold
     ``pending_t0`` of the layout). unroll: epochs per iteration of the scan; checkpoint:
     rematerialise each epoch in reverse mode (``jax.checkpoint`` of the scan body: reverse-mode
-    memory is then the carried state per epoch, ~2 kB, instead of every intermediate)."""
+    memory is then the carried state per epoch, ~2 kB, instead of every intermediate).
+    records: False for the objectives of tuning, which read only the updates: then no block-end
+    states are kept (``states`` is None, ``final`` the state after the last epoch) and ``diag``
+    has one entry per epoch (leading axis E; epochs without an update have ``attempted``
+    False) instead of being scattered to the (B, K) slots; values equal the full run's."""
     yaw = bool(getattr(params, "yaw_aiding", False))
     if params.mode != layout.mode or yaw != layout.yaw_aiding:
         raise ValueError(f"layout built for mode {layout.mode!r} (yaw aiding {layout.yaw_aiding}), "
@@ -596,6 +605,8 @@ def run_epochs(
         slot = {"dt": jnp.zeros((), dt.dtype), "gyro": ep["fix_gyro"], "accel": jnp.zeros(3, dt.dtype),
                 "y": ep["fix_y"], "cov": ep["fix_cov"], "has": ep["fix_has"]}
         fs_post, diags = upd_step(fs_pre, slot)
+        if not records:
+            return fs_post, nav._pack_diag(diags)
         # records: [R (9), v, p, ba, bg, P (225)] per block ending in this epoch
         xflat = jnp.concatenate([xs.R.reshape(-1, 9), xs.v, xs.p, xs.ba, xs.bg], axis=1)
         post_flat = jnp.concatenate([fs_post.x.R.reshape(9), fs_post.x.v, fs_post.x.p, fs_post.x.ba,
@@ -605,7 +616,17 @@ def run_epochs(
         return fs_post, jnp.concatenate([rec.reshape(-1), nav._pack_diag(diags)])
 
     body = jax.checkpoint(epoch) if checkpoint else epoch
-    _, out = jax.lax.scan(body, fs0, _pack_epochs(layout), unroll=unroll)
+    fs_end, out = jax.lax.scan(body, fs0, _pack_epochs(layout), unroll=unroll)
+    n_gnss = n_ant - 1 if yaw else n_ant
+    dims = (3,) * (1 if params.mode == "position_heading" else n_gnss)
+    if params.mode == "position_heading":
+        dims = dims + (1,)
+    if yaw:
+        dims = dims + (1,)
+    if not records:
+        diags = nav._unpack_diag(out, dims)
+        ll = sum(jnp.sum(jnp.where(d.accepted, d.loglik, 0.0)) for d in diags)
+        return nav.RunOutput(states=None, diag=diags, loglik=ll, final=fs_end)
     n_rec = 21 + 225
     rec = out[:, : J * n_rec].reshape(-1, n_rec)
     pdiag = out[:, J * n_rec :]
@@ -627,12 +648,6 @@ def run_epochs(
     BK = layout.B * layout.K
     dense = jnp.zeros((BK + 1, pdiag.shape[-1]), pdiag.dtype).at[layout.diag_slot].set(pdiag, mode="drop")
     dense = dense[:BK].reshape(layout.B, layout.K, -1)
-    n_gnss = n_ant - 1 if yaw else n_ant
-    dims = (3,) * (1 if params.mode == "position_heading" else n_gnss)
-    if params.mode == "position_heading":
-        dims = dims + (1,)
-    if yaw:
-        dims = dims + (1,)
     diags = nav._unpack_diag(dense, dims)
     ll = sum(jnp.sum(jnp.where(d.accepted, d.loglik, 0.0)) for d in diags)
     final = jax.tree_util.tree_map(lambda a: a[-1], states)

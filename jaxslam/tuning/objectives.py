@@ -13,8 +13,10 @@
 The filter is the one ``jaxslam reprocess`` runs: for the deferred-covariance ESKF with
 ``filter.eskf_engine: epochs`` (the default) the epoch engine of :mod:`jaxslam.filters.nav_epochs`
 (one scan step per GNSS epoch, checkpointed per epoch for reverse mode; the same filter as the
-per-IMU-sample scan to ~1e-11, ~3x faster, and so are its derivatives), else ``nav.run`` over the
-timeline (checkpointed scan).
+per-IMU-sample scan to ~1e-11, ~3x faster, and so are its derivatives), run with
+``records=False`` (only the updates' diagnostics, one row per epoch: no block states or dense
+per-slot arrays for the tangents to carry; 1 h: gradient + Fisher 48 s -> 31 s), else
+``nav.run`` over the timeline (checkpointed scan).
 
 Several missions share one ``u``: the objective is the sum over missions (one configuration
 fitted to a fleet's logs). Gating is switched off (gate = inf) so the objectives are smooth.
@@ -168,21 +170,23 @@ def run_mission(problem: Problem, m: MissionData, u: Float[Array, " n"]) -> nav.
     x0 = dataclasses.replace(m.fs0.x, ba=ba, bg=bg)
     fs0 = dataclasses.replace(m.fs0, x=x0, P=jnp.diag(s**2))
     if m.layout is not None:
-        return nav_epochs.run_epochs(params, fs0, m.layout, checkpoint=True)
+        return nav_epochs.run_epochs(params, fs0, m.layout, checkpoint=True, records=False)
     return nav.run(problem.core, params, fs0, m.arrays, checkpoint=True)
 
 
 def nis_statistics(out: nav.RunOutput) -> list[tuple[Array, Array, Array]]:
-    """Per stream: (count of accepted updates, mean NIS, mean nu_i^2 / S_ii per component (d,))."""
+    """Per stream: (count of accepted updates, mean NIS, mean nu_i^2 / S_ii per component (d,)).
+    The diagnostics' leading axes are the slots (B, K) of ``nav.run`` or the epochs (E,) of
+    ``run_epochs(records=False)``."""
     stats = []
     for d in out.diag:
-        w = jnp.logical_and(d.accepted, d.attempted).astype(float)  # (B, K)
+        w = jnp.logical_and(d.accepted, d.attempted).astype(float)  # (B, K) or (E,)
         n = jnp.sum(w)
         nd = jnp.maximum(n, 1.0)
         mean_nis = jnp.sum(w * d.nis) / nd
         S_diag = jnp.diagonal(d.S, axis1=-2, axis2=-1)
         safe = jnp.where(w[..., None] > 0, S_diag, 1.0)
-        comp = jnp.sum(w[..., None] * d.innovation**2 / safe, axis=(0, 1)) / nd
+        comp = jnp.sum(w[..., None] * d.innovation**2 / safe, axis=tuple(range(w.ndim))) / nd
         stats.append((n, mean_nis, comp))
     return stats
 
@@ -312,7 +316,24 @@ def _value_grad_fisher(u: Float[Array, " n"], problem: Problem):
     return s * val, s * dval, s * fisher
 
 
-value_grad_fisher = eqx.filter_jit(_value_grad_fisher)
+_value_grad_fisher_jit = eqx.filter_jit(_value_grad_fisher)
+# the last evaluation of value_grad_fisher: the Laplace pass at the optimum (tuning.uncertainty)
+# is the Fisher scoring's last evaluation (tuning.optimize), not computed twice
+_LAST: dict = {"key": None, "missions": None, "value": None}
+
+
+def value_grad_fisher(u: Float[Array, " n"], problem: Problem):
+    """:func:`_value_grad_fisher`, compiled. The last result is kept: called again with the
+    same ``u`` and problem (the same missions object, parameters, kind, extra and scale) it is
+    returned without another filter pass."""
+    u = jnp.asarray(u)
+    key = (id(problem.missions), problem.tunable, problem.kind, id(problem.extra), problem.scale,
+           np.asarray(u).tobytes())
+    if _LAST["key"] == key and _LAST["missions"] is problem.missions:
+        return _LAST["value"]
+    out = _value_grad_fisher_jit(u, problem)
+    _LAST.update(key=key, missions=problem.missions, value=out)
+    return out
 
 
 def _value_and_grad_fwd(u, problem):

@@ -65,6 +65,7 @@ class OptResult:
     seconds: float
     method: str
     restarts: list = dataclasses.field(default_factory=list)  # (initial x, fun, converged)
+    stages: list = dataclasses.field(default_factory=list)  # earlier stages (warm start): dicts
 
 
 # ---- evaluation recording (host callback inside the compiled solvers) ------------------------
@@ -511,12 +512,18 @@ def fit(
     maxiter: int = 200,
     tol: float = 1e-6,
     uncertainty: bool = True,
+    warm_start_s: Optional[float] = 600.0,
 ) -> TuningResult:
     """Fit the configuration keys ``keys`` (and ``extra_blocks``) to ``logs``.
 
     ``method``: a name of :data:`METHODS`; default ``"scoring"`` for the NLL, ``"bfgs"`` for the
     NIS objective. ``starts``: additional initial configurations (restarts); the configuration's
-    own values are always the first start. Returns the fitted configuration, per-parameter initial / fitted /
+    own values are always the first start. ``warm_start_s``: with Fisher scoring, when every
+    mission is longer than twice this, the starts are first fitted on the missions' first
+    ``warm_start_s`` seconds (:meth:`MissionLog.head`; each evaluation a fraction of the cost)
+    and the full missions' scoring starts from that fit, so the long filter runs only for the
+    last few steps (coarse to fine; the result is the full missions' optimum, by the same
+    convergence test; ``opt.stages`` records the first stage). None: off. Returns the fitted configuration, per-parameter initial / fitted /
     1-sigma (1-sigma from the NLL's Hessian, also when the objective is ``"nis"``), objective and
     NIS statistics before and after."""
     from jaxslam.tuning import objectives as ob
@@ -532,7 +539,18 @@ def fit(
     if method is None:
         method = "scoring" if objective == "nll" else "bfgs"
     if method == "scoring":
+        stages = []
+        if warm_start_s and all(lg.duration_s > 2.0 * warm_start_s for lg in logs):
+            head = ob.make_problem([lg.head(warm_start_s) for lg in logs], cfg, ts, filter_type, objective, extra_term)
+            first = minimize_scoring(head, x0s, maxiter=min(maxiter, 100), tol=tol)
+            log.info("warm start on the first %.0f s: %d evaluations, %.1f s (%s)",
+                     warm_start_s, first.n_eval, first.seconds, first.message)
+            stages.append({"stage": f"first {warm_start_s:g} s of each mission", "evaluations": first.n_eval,
+                           "iterations": first.n_iter, "converged": first.converged, "objective": first.fun,
+                           "seconds": first.seconds, "restarts": len(first.restarts)})
+            x0s = [first.x]
         opt = minimize_scoring(problem, x0s, maxiter=min(maxiter, 100), tol=tol)
+        opt.stages = stages
     elif method == "lm":
         if objective != "nis" or extra_term is not None:
             raise ValueError("method 'lm' fits the NIS objective (its least-squares form) without extra terms")

@@ -63,6 +63,7 @@ def report_dict(result, missions: list | None = None) -> dict:
             "converged": opt.converged,
             "message": opt.message,
             "restarts": [{"objective": _num(f), "converged": c} for _, f, c in opt.restarts],
+            "stages": [{k: (_num(v) if isinstance(v, float) else v) for k, v in st.items()} for st in opt.stages],
         },
         "unobservable": list(un.unobservable) if un is not None else [],
         "warning": un.warning if un is not None else "",
