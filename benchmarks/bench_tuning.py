@@ -10,8 +10,8 @@ innovation NLL (scaled by the measurement count). Gradient-based: optimistix BFG
 scoring (the default of ``jaxslam tune`` for the NLL). Baseline: scipy Nelder-Mead (adaptive)
 from the same start on the same jitted objective, to the same objective tolerance. Reported: wall seconds (best of 3 for forward / gradient, after compile),
 evaluations, final objective of each, and the ratios; and the whole ``jaxslam tune`` fit
-(``optimize.fit``: NIS before / after, Fisher scoring with its warm start on the first 10 minutes of
-missions over 20 minutes, Laplace 1-sigma), warm, with its first-call time. BFGS is skipped on missions over 10 minutes unless ``--bfgs``. The gradient is forward mode (one tangent per
+(``optimize.fit``: NIS before / after, Fisher scoring warm-started on the first 120 s and 600 s of
+missions longer than twice those, Laplace 1-sigma), warm, with its first-call time. BFGS is skipped on missions over 10 minutes unless ``--bfgs``. The gradient is forward mode (one tangent per
 parameter, with the Fisher information from the same pass); the full run also times reverse mode
 through the checkpointed scan for comparison. Nelder-Mead is run on the shortest
 mission only in full mode (on 1 h it would take hours); the ratio is stated for that mission.
@@ -81,7 +81,8 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
     pb = ob.scaled(ob.make_problem([log], cfg, ts, "eskf"))
     u0 = jnp.asarray(ts.initial(cfg))
     fwd, _, _ = best_of(ob.objective_jit, u0, pb, k=3, warmup=1)
-    grad, _, _ = best_of(ob.value_and_grad, u0, pb, k=3, warmup=1)  # forward mode (+ Fisher)
+    # forward mode (+ Fisher); the compiled pass itself (value_grad_fisher returns its last result again)
+    grad, _, _ = best_of(ob._value_grad_fisher_jit, u0, pb, k=3, warmup=1)
     rev = None
     if reverse:  # the same gradient by reverse mode through the checkpointed scan
         rev, _, _ = best_of(eqx.filter_jit(_reverse_vg), u0, pb, k=3, warmup=1)
@@ -95,8 +96,8 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
     # evaluation is memoised): the scoring time is then after compilation
     jax.block_until_ready(ob.value_grad_fisher(u0 + 1e-3, dataclasses.replace(pb, scale=1.0)))
     sc_r = optimize.minimize_scoring(pb, [u0], tol=1e-6)
-    # the whole `jaxslam tune` fit: objective and NIS before / after, scoring (warm start on the
-    # first 10 min when the mission is longer than 20 min), Laplace 1-sigma; first call compiles
+    # the whole `jaxslam tune` fit: objective and NIS before / after, scoring (warm-started on the
+    # first 120 s / 600 s of longer missions), Laplace 1-sigma; the first call compiles
     t0 = time.perf_counter()
     _fit(log, cfg)
     fit_first = time.perf_counter() - t0

@@ -156,15 +156,40 @@ def test_tune_recovers_gnss_sigmas_and_nis_in_band(truth):
     print("bfgs evaluations", b.n_eval)
     # warm start (what fit does on missions over 20 min): scoring on the first 15 s, then on the
     # whole 40 s from there: the whole mission's optimum, with fewer whole-mission evaluations
-    w = optimize.fit([log], start, SIGMA_KEYS, maxiter=100, warm_start_s=15.0)
-    assert w.opt.converged and len(w.opt.stages) == 1, w.opt.message
-    st = w.opt.stages[0]
-    assert st["converged"] and st["evaluations"] >= 3
-    print("warm start: head evaluations", st["evaluations"], "whole-mission evaluations", w.opt.n_eval)
+    w = optimize.fit([log], start, SIGMA_KEYS, maxiter=100, warm_start_s=(15.0, 10.0, 30.0))  # 30: over half
+    assert w.opt.converged and [st["stage"] for st in w.opt.stages] == [
+        "first 10 s of each mission", "first 15 s of each mission"], (w.opt.message, w.opt.stages)
+    assert all(st["converged"] for st in w.opt.stages) and w.opt.stages[0]["evaluations"] >= 3
+    print("warm start: stage evaluations", [st["evaluations"] for st in w.opt.stages],
+          "whole-mission evaluations", w.opt.n_eval)
     assert w.opt.n_eval < r.opt.n_eval
     np.testing.assert_allclose(w.fitted, r.fitted, rtol=1e-3)  # both within 1e-3 sigma-ish of the optimum
     assert w.objective_after == pytest.approx(r.objective_after, abs=1e-4)  # nats
     np.testing.assert_allclose(w.sigma, r.sigma, rtol=1e-2)
+
+
+def test_warm_start_worse_on_the_whole_mission_is_not_used(truth, monkeypatch):
+    """A stage whose optimum is worse on the whole missions than the configuration (here forced:
+    the stage's scoring returns every sigma e^3 times too small) is not used as the start."""
+    sc, res = truth
+    log = noisy_log(sc, res, 3)
+    start = _off(Config(), 0.15, 0.005, 0.0045, 0.3)
+    real = optimize.minimize_scoring
+    calls = []
+
+    def fake(problem, x0s, **kw):
+        calls.append(len(problem.missions))
+        out = real(problem, x0s, **kw)
+        if len(calls) == 1:  # the 10 s stage
+            out.x = np.asarray(x0s[0]) - 3.0
+        return out
+
+    monkeypatch.setattr(optimize, "minimize_scoring", fake)
+    w = optimize.fit([log], start, SIGMA_KEYS, maxiter=100, warm_start_s=10.0, uncertainty=False)
+    assert len(calls) == 2 and w.opt.converged
+    st = w.opt.stages[0]
+    assert st["used"] is False and st["objective_whole_missions"] > w.objective_before
+    assert np.all(np.abs(w.fitted / np.array([0.015, 0.03, 0.015, 0.03]) - 1) < 0.10), w.fitted
 
 
 def _quadratic(u, args):

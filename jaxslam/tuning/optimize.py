@@ -33,7 +33,7 @@ import dataclasses
 import functools
 import logging
 import time
-from typing import Callable, Optional, Sequence
+from typing import Callable, Optional, Sequence, Union
 
 import equinox as eqx
 import jax
@@ -512,18 +512,22 @@ def fit(
     maxiter: int = 200,
     tol: float = 1e-6,
     uncertainty: bool = True,
-    warm_start_s: Optional[float] = 600.0,
+    warm_start_s: Union[float, Sequence[float], None] = (120.0, 600.0),
 ) -> TuningResult:
     """Fit the configuration keys ``keys`` (and ``extra_blocks``) to ``logs``.
 
     ``method``: a name of :data:`METHODS`; default ``"scoring"`` for the NLL, ``"bfgs"`` for the
     NIS objective. ``starts``: additional initial configurations (restarts); the configuration's
-    own values are always the first start. ``warm_start_s``: with Fisher scoring, when every
-    mission is longer than twice this, the starts are first fitted on the missions' first
-    ``warm_start_s`` seconds (:meth:`MissionLog.head`; each evaluation a fraction of the cost)
-    and the full missions' scoring starts from that fit, so the long filter runs only for the
-    last few steps (coarse to fine; the result is the full missions' optimum, by the same
-    convergence test; ``opt.stages`` records the first stage). None: off. Returns the fitted configuration, per-parameter initial / fitted /
+    own values are always the first start. ``warm_start_s``: with Fisher scoring, coarse to fine:
+    for each length ``h`` (seconds, increasing) shorter than half of every mission, the fit is
+    first run on the missions' first ``h`` seconds (:meth:`MissionLog.head`; an evaluation costs
+    in proportion to the length), each stage starting from the previous stage's optimum and the
+    full missions' scoring from the last one, so the long filter runs only for the last few
+    steps. The result is the full missions' optimum, by the same convergence test;
+    ``opt.stages`` records the earlier stages. When the last stage's result has a higher
+    objective on the whole missions than the first start (a head too short to excite some
+    parameter), the whole-mission scoring starts from the configuration instead (one forward
+    pass to check; ``used: False`` in the stage). None or ``()``: off. Returns the fitted configuration, per-parameter initial / fitted /
     1-sigma (1-sigma from the NLL's Hessian, also when the objective is ``"nis"``), objective and
     NIS statistics before and after."""
     from jaxslam.tuning import objectives as ob
@@ -540,15 +544,24 @@ def fit(
         method = "scoring" if objective == "nll" else "bfgs"
     if method == "scoring":
         stages = []
-        if warm_start_s and all(lg.duration_s > 2.0 * warm_start_s for lg in logs):
-            head = ob.make_problem([lg.head(warm_start_s) for lg in logs], cfg, ts, filter_type, objective, extra_term)
-            first = minimize_scoring(head, x0s, maxiter=min(maxiter, 100), tol=tol)
-            log.info("warm start on the first %.0f s: %d evaluations, %.1f s (%s)",
-                     warm_start_s, first.n_eval, first.seconds, first.message)
-            stages.append({"stage": f"first {warm_start_s:g} s of each mission", "evaluations": first.n_eval,
-                           "iterations": first.n_iter, "converged": first.converged, "objective": first.fun,
-                           "seconds": first.seconds, "restarts": len(first.restarts)})
-            x0s = [first.x]
+        heads = [warm_start_s] if isinstance(warm_start_s, (int, float)) else list(warm_start_s or ())
+        shortest = min(lg.duration_s for lg in logs)
+        for h in sorted(float(x) for x in heads if x and 2.0 * float(x) < shortest):
+            head = ob.make_problem([lg.head(h) for lg in logs], cfg, ts, filter_type, objective, extra_term)
+            st = minimize_scoring(head, x0s, maxiter=min(maxiter, 100), tol=tol)
+            log.info("warm start on the first %.0f s: %d evaluations, %.1f s (%s)", h, st.n_eval, st.seconds, st.message)
+            stages.append({"stage": f"first {h:g} s of each mission", "evaluations": st.n_eval,
+                           "iterations": st.n_iter, "converged": st.converged, "objective": st.fun,
+                           "seconds": st.seconds, "restarts": len(st.restarts)})
+            x0s = [st.x]
+        if stages:  # a head that does not excite some parameter may mislead: keep the better start
+            f_stage = _nis_and_objective(problem, x0s[0])[1]
+            stages[-1]["objective_whole_missions"] = f_stage
+            if not f_stage <= f_before:
+                log.warning("the warm start is worse on the whole missions (%.6g > %.6g): starting from "
+                            "the configuration instead", f_stage, f_before)
+                stages[-1]["used"] = False
+                x0s = [u0] + [ts.initial(c, extra_values) for c in starts]
         opt = minimize_scoring(problem, x0s, maxiter=min(maxiter, 100), tol=tol)
         opt.stages = stages
     elif method == "lm":
