@@ -81,8 +81,7 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
     pb = ob.scaled(ob.make_problem([log], cfg, ts, "eskf"))
     u0 = jnp.asarray(ts.initial(cfg))
     fwd, _, _ = best_of(ob.objective_jit, u0, pb, k=3, warmup=1)
-    # forward mode (+ Fisher); the compiled pass itself (value_grad_fisher returns its last result again)
-    grad, _, _ = best_of(ob._value_grad_fisher_jit, u0, pb, k=3, warmup=1)
+    grad, _, _ = best_of(ob.value_and_grad, u0, pb, k=3, warmup=1)  # forward mode (+ Fisher)
     rev = None
     if reverse:  # the same gradient by reverse mode through the checkpointed scan
         rev, _, _ = best_of(eqx.filter_jit(_reverse_vg), u0, pb, k=3, warmup=1)
@@ -92,9 +91,9 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
         # a second run: the tuning time without compilation
         r = optimize.minimize(ob.objective_fwdgrad, u0, pb, "bfgs", tol=1e-6, maxiter=200)
     # Fisher scoring (fit's default for the NLL), also warm
-    # compile the unscaled problem's pass first (scale is static), at another point (the last
-    # evaluation is memoised): the scoring time is then after compilation
-    jax.block_until_ready(ob.value_grad_fisher(u0 + 1e-3, dataclasses.replace(pb, scale=1.0)))
+    # compile the unscaled problem's pass first (scale is static): the scoring time is then
+    # after compilation
+    jax.block_until_ready(ob.value_grad_fisher(u0, dataclasses.replace(pb, scale=1.0)))
     sc_r = optimize.minimize_scoring(pb, [u0], tol=1e-6)
     # the whole `jaxslam tune` fit: objective and NIS before / after, scoring (warm-started on the
     # first 120 s / 600 s of longer missions), Laplace 1-sigma; the first call compiles

@@ -154,8 +154,13 @@ def test_tune_recovers_gnss_sigmas_and_nis_in_band(truth):
     np.testing.assert_allclose(np.exp(b.x), r.fitted, rtol=2e-3)
     assert b.fun == pytest.approx(r.objective_after * pb.scale, rel=1e-7)
     print("bfgs evaluations", b.n_eval)
-    # warm start (what fit does on missions over 20 min): scoring on the first 15 s, then on the
-    # whole 40 s from there: the whole mission's optimum, with fewer whole-mission evaluations
+    # fit's 1-sigma uses the scoring's last Fisher information (at r.u): the same as a new pass
+    from jaxslam.tuning import uncertainty
+
+    np.testing.assert_allclose(r.sigma, uncertainty.laplace(pb, r.u).sigma, rtol=1e-10)
+    # warm start (what fit does, with stages of 120 s and 600 s, on missions over 4 min): scoring on
+    # the first 10 s, then 15 s, then on the whole 40 s from there: the whole mission's optimum,
+    # with fewer whole-mission evaluations
     w = optimize.fit([log], start, SIGMA_KEYS, maxiter=100, warm_start_s=(15.0, 10.0, 30.0))  # 30: over half
     assert w.opt.converged and [st["stage"] for st in w.opt.stages] == [
         "first 10 s of each mission", "first 15 s of each mission"], (w.opt.message, w.opt.stages)
@@ -377,4 +382,3 @@ def test_hessian_sigma_matches_monte_carlo_spread():
     # and the fits are unbiased: the mean over the missions within 3 standard errors of truth
     truth = np.asarray(ts.physical_flat(jnp.asarray(u0)))
     assert np.all(np.abs(X.mean(axis=0) - truth) < 3 * spread / np.sqrt(MC_RUNS)), (X.mean(axis=0), truth)
-

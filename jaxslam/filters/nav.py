@@ -233,6 +233,20 @@ def _pack_diag(diags: tuple[UpdateResult, ...]) -> Array:
     return jnp.concatenate(parts)
 
 
+def _stream_dims(params: NavFilterParams, n_ant: int) -> tuple[int, ...]:
+    """Innovation dimension of each measurement stream, in the order of ``RunOutput.diag``:
+    3 per antenna (the first only in mode "position_heading", then the heading's 1), and 1 for
+    AHRS yaw aiding (the last input column, not an antenna)."""
+    yaw = bool(getattr(params, "yaw_aiding", False))
+    n_gnss = n_ant - 1 if yaw else n_ant
+    dims = (3,) * (1 if params.mode == "position_heading" else n_gnss)
+    if params.mode == "position_heading":
+        dims = dims + (1,)
+    if yaw:
+        dims = dims + (1,)
+    return dims
+
+
 def _unpack_diag(packed: Array, dims: tuple[int, ...]) -> tuple[UpdateResult, ...]:
     out, i = [], 0
     lead = packed.shape[:-1]
@@ -266,12 +280,7 @@ def run(
     n_ant = arrays["y"].shape[2]
     use_cov = params.use_message_covariance
     step = _slot_step(core, params, n_ant)
-    n_gnss = n_ant - 1 if params.yaw_aiding else n_ant
-    dims = (3,) * (1 if params.mode == "position_heading" else n_gnss)
-    if params.mode == "position_heading":
-        dims = dims + (1,)
-    if params.yaw_aiding:
-        dims = dims + (1,)
+    dims = _stream_dims(params, n_ant)
 
     def slot(fs, row):
         fs, diags = step(fs, _unpack_slot(row, n_ant, use_cov))

@@ -617,12 +617,7 @@ def run_epochs(
 
     body = jax.checkpoint(epoch) if checkpoint else epoch
     fs_end, out = jax.lax.scan(body, fs0, _pack_epochs(layout), unroll=unroll)
-    n_gnss = n_ant - 1 if yaw else n_ant
-    dims = (3,) * (1 if params.mode == "position_heading" else n_gnss)
-    if params.mode == "position_heading":
-        dims = dims + (1,)
-    if yaw:
-        dims = dims + (1,)
+    dims = nav._stream_dims(params, n_ant)
     if not records:
         diags = nav._unpack_diag(out, dims)
         ll = sum(jnp.sum(jnp.where(d.accepted, d.loglik, 0.0)) for d in diags)

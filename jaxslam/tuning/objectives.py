@@ -316,24 +316,7 @@ def _value_grad_fisher(u: Float[Array, " n"], problem: Problem):
     return s * val, s * dval, s * fisher
 
 
-_value_grad_fisher_jit = eqx.filter_jit(_value_grad_fisher)
-# the last evaluation of value_grad_fisher: the Laplace pass at the optimum (tuning.uncertainty)
-# is the Fisher scoring's last evaluation (tuning.optimize), not computed twice
-_LAST: dict = {"key": None, "missions": None, "value": None}
-
-
-def value_grad_fisher(u: Float[Array, " n"], problem: Problem):
-    """:func:`_value_grad_fisher`, compiled. The last result is kept: called again with the
-    same ``u`` and problem (the same missions object, parameters, kind, extra and scale) it is
-    returned without another filter pass."""
-    u = jnp.asarray(u)
-    key = (id(problem.missions), problem.tunable, problem.kind, id(problem.extra), problem.scale,
-           np.asarray(u).tobytes())
-    if _LAST["key"] == key and _LAST["missions"] is problem.missions:
-        return _LAST["value"]
-    out = _value_grad_fisher_jit(u, problem)
-    _LAST.update(key=key, missions=problem.missions, value=out)
-    return out
+value_grad_fisher = eqx.filter_jit(_value_grad_fisher)
 
 
 def _value_and_grad_fwd(u, problem):

@@ -66,6 +66,7 @@ class OptResult:
     method: str
     restarts: list = dataclasses.field(default_factory=list)  # (initial x, fun, converged)
     stages: list = dataclasses.field(default_factory=list)  # earlier stages (warm start): dicts
+    fisher: Optional[np.ndarray] = None  # Fisher information at x (scoring: its last evaluation)
 
 
 # ---- evaluation recording (host callback inside the compiled solvers) ------------------------
@@ -346,7 +347,8 @@ def minimize_least_squares(
 
 def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3):
     """One Fisher-scoring run from ``u0`` on the (unscaled) ``problem``: see
-    :func:`minimize_scoring`. Returns ``(u, f, converged, iterations, message)``."""
+    :func:`minimize_scoring`. Returns ``(u, f, converged, iterations, message, F)`` with ``F``
+    the Fisher information at ``u``."""
     from jaxslam.tuning.objectives import value_grad_fisher
 
     def evaluate(u):
@@ -365,14 +367,14 @@ def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3):
     u = np.asarray(u0, dtype=float)
     v, g, F = evaluate(u)
     if not (np.isfinite(v) and np.all(np.isfinite(g)) and np.all(np.isfinite(F))):
-        return u, v, False, 0, "the objective or its derivatives are not finite at the start"
+        return u, v, False, 0, "the objective or its derivatives are not finite at the start", F
     lam = lambda0
     for it in range(1, maxiter + 1):
         d_scale = np.maximum(np.diag(F), 1e-12 * max(float(np.max(np.diag(F))), 1e-300))
         floor = np.diag(1e-12 * d_scale)
         decrement = 0.5 * float(g @ solve(F + floor, g))  # expected NLL decrease of a full step
         if decrement < tol:
-            return u, v, True, it - 1, "converged"
+            return u, v, True, it - 1, "converged", F
         while True:
             d = -solve(F + lam * np.diag(d_scale) + floor, g)
             vn, gn, Fn = evaluate(u + d)
@@ -384,13 +386,13 @@ def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3):
                 return u, v, False, it, (
                     f"Fisher scoring found no descent step (damping {lam:.1g}); the objective is "
                     "flat or not smooth here"
-                )
+                ), F
         # a barely damped step that changed nothing measurable: at the optimum up to rounding
         converged_f = lam <= lambda0 and abs(v - vn) < 1e-3 * tol
         u, v, g, F = u + d, vn, gn, Fn
         if converged_f:
-            return u, v, True, it, "converged (no further decrease)"
-    return u, v, False, maxiter, f"Fisher scoring: Newton decrement {decrement:.3g} > tol {tol:g} after {maxiter} steps"
+            return u, v, True, it, "converged (no further decrease)", F
+    return u, v, False, maxiter, f"Fisher scoring: Newton decrement {decrement:.3g} > tol {tol:g} after {maxiter} steps", F
 
 
 def minimize_scoring(problem, x0s: Sequence, *, maxiter: int = 50, tol: float = 1e-6) -> OptResult:
@@ -409,12 +411,13 @@ def minimize_scoring(problem, x0s: Sequence, *, maxiter: int = 50, tol: float = 
     def run(x0) -> OptResult:
         _HISTORY.clear()
         t0 = time.perf_counter()
-        u, fun, ok, nit, msg = _scoring_one(problem, x0, maxiter, tol)
+        u, fun, ok, nit, msg, F = _scoring_one(problem, x0, maxiter, tol)
         if not ok:
             log.warning("scoring did not converge: %s", msg)
         return OptResult(
             x=np.asarray(u), fun=float(fun), converged=ok, n_iter=nit, n_eval=len(_HISTORY),
             history=list(_HISTORY), message=msg, seconds=time.perf_counter() - t0, method="scoring",
+            fisher=F,
         )
 
     return _best_of_starts(x0s, run)
@@ -543,7 +546,7 @@ def fit(
     if method is None:
         method = "scoring" if objective == "nll" else "bfgs"
     if method == "scoring":
-        stages = []
+        stages, all_starts = [], x0s
         heads = [warm_start_s] if isinstance(warm_start_s, (int, float)) else list(warm_start_s or ())
         shortest = min(lg.duration_s for lg in logs)
         for h in sorted(float(x) for x in heads if x and 2.0 * float(x) < shortest):
@@ -561,7 +564,7 @@ def fit(
                 log.warning("the warm start is worse on the whole missions (%.6g > %.6g): starting from "
                             "the configuration instead", f_stage, f_before)
                 stages[-1]["used"] = False
-                x0s = [u0] + [ts.initial(c, extra_values) for c in starts]
+                x0s = all_starts
         opt = minimize_scoring(problem, x0s, maxiter=min(maxiter, 100), tol=tol)
         opt.stages = stages
     elif method == "lm":
@@ -582,7 +585,8 @@ def fit(
     sigma = np.full(ts.size, np.nan)
     if uncertainty:
         nll_problem = problem if objective == "nll" else dataclasses.replace(problem, kind="nll")
-        un = unc.laplace(nll_problem, u)
+        # the scoring's last evaluation is at u: its Fisher information, not another filter pass
+        un = unc.laplace(nll_problem, u, fisher_matrix=opt.fisher if objective == "nll" else None)
         sigma = un.sigma
     phys = {k: np.asarray(v) for k, v in ts.physical(jnp.asarray(u)).items()}
     extra_fitted = {s.key: phys[s.key] for s in extra_blocks}

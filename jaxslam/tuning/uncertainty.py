@@ -92,19 +92,26 @@ def _cholesky_resolutions(ts, x: np.ndarray, r: np.ndarray) -> None:
 CURVATURES = ("fisher", "hessian")
 
 
-def laplace(problem: Problem, u, threshold: float = 0.3, curvature: str = "fisher") -> Uncertainty:
+def laplace(
+    problem: Problem, u, threshold: float = 0.3, curvature: str = "fisher", fisher_matrix=None
+) -> Uncertainty:
     """Uncertainty and observability of the parameters of ``problem`` at ``u`` (the optimum).
 
     ``curvature``: ``"fisher"`` (default) the Fisher information of the innovation likelihood
     from one forward-mode pass, or ``"hessian"`` the exact Hessian of the NLL (forward over
     forward; several times the compile time). At the optimum of a well-specified model the two
-    agree asymptotically; the Fisher information is never indefinite."""
+    agree asymptotically; the Fisher information is never indefinite. ``fisher_matrix``: that
+    Fisher information at ``u`` when the caller has it (``OptResult.fisher`` of Fisher scoring,
+    whose last evaluation is at its optimum): no filter pass then."""
     if curvature not in CURVATURES:
         raise ValueError(f"unknown curvature {curvature!r}: choose one of {CURVATURES}")
     ts = problem.tunable
     problem = dataclasses.replace(problem, scale=1.0)
     u = jnp.asarray(u)
-    H = fisher(u, problem) if curvature == "fisher" else hessian(u, problem)
+    if curvature == "fisher":
+        H = np.asarray(fisher_matrix) if fisher_matrix is not None else fisher(u, problem)
+    else:
+        H = hessian(u, problem)
     H = 0.5 * (H + H.T)
     x = np.asarray(ts.physical_flat(u))
     J = np.asarray(jax.jacfwd(ts.physical_flat)(u))
