@@ -36,7 +36,8 @@ what it would take on an idle machine. Ratios are printed for both.
   ``jax.jit(nav.run(..., checkpoint=False))``) over the whole timeline in one call, inputs
   already on the device. Per IMU step = seconds / IMU samples propagated (padding slots of the
   blocked timeline and the GNSS updates are included in the cost).
-* ``nav_epochs`` (ESKF, bare): ``jaxslam.filters.nav_epochs.run_epochs``, the same filter as the
+* ``nav_epochs`` (ESKF and preintegrated UKF-M, bare): ``jaxslam.filters.nav_epochs.run_epochs``,
+  the same filter as the
   ``nav.run`` row (checked: largest difference of the block states and covariances printed) with
   one scan step per GNSS epoch (parallel-in-time strapdown, batched covariance flushes) instead
   of one per IMU sample; its host-side layout (``build_epoch_layout``) is timed separately and
@@ -96,6 +97,7 @@ The machine is shared: read the ratios, not the absolute seconds alone.
 from __future__ import annotations
 
 import argparse
+import functools
 import dataclasses
 import math
 import time
@@ -293,13 +295,13 @@ def setup_jaxslam(pb: Problem, ftype: str, data_label: str, rounds: int) -> tupl
                   max_rounds=rounds - 1, times=[warm_s], cpu_times=[warm_cpu]),
     ]
     ex = dict(core=core, fs0=fs0, arrays=arrays, sol=sol, scan=scan)
-    if ftype == "eskf" and pb.cfg.filter.covariance_interval_s > 0.0:
-        c, ex["epochs"] = setup_epochs(pb, fs0, out, data_label, rmse)
+    if core.epochs is not None and pb.cfg.filter.covariance_interval_s > 0.0:
+        c, ex["epochs"] = setup_epochs(pb, ftype, core, fs0, out, data_label, rmse)
         cs.insert(1, c)
     return cs, ex
 
 
-_run_epochs = jax.jit(nav_epochs.run_epochs)
+_run_epochs = jax.jit(nav_epochs.run_epochs, static_argnames="core")
 
 
 def _max_rel_diff(a, b) -> float:
@@ -316,28 +318,31 @@ def _max_rel_diff(a, b) -> float:
     return out
 
 
-def setup_epochs(pb: Problem, fs0, ref_out, data_label: str, rmse: float) -> tuple[Contender, dict]:
-    """The ESKF through ``nav_epochs.run_epochs`` on the same timeline: host layout (timed),
-    compile, equality with the bare ``nav.run`` output, contender."""
+def setup_epochs(pb: Problem, ftype: str, core, fs0, ref_out, data_label: str, rmse: float
+                 ) -> tuple[Contender, dict]:
+    """The filter (deferred ESKF or preintegrated UKF-M) through ``nav_epochs.run_epochs`` on
+    the same timeline: host layout (timed), compile, equality with the bare ``nav.run``
+    output, contender."""
     arrays_np = pb.prep.timeline.arrays()
     lay, layout_s = wall(nav_epochs.build_epoch_layout, arrays_np, pb.cfg.filter.covariance_interval_s,
                          pb.params.mode)
     lay = jax.device_put(lay)
-    _, lower_s, compile_s = aot_compile(_run_epochs, pb.params, fs0, lay)
-    out, _ = wall(_run_epochs, pb.params, fs0, lay)
+    fn = functools.partial(_run_epochs, core=core)
+    _, lower_s, compile_s = aot_compile(_run_epochs, pb.params, fs0, lay, core=core)
+    out, _ = wall(fn, pb.params, fs0, lay)
     n = pb.n_imu
     E, M = lay.dt.shape
     row = dict(
-        bench=BENCH, name="jaxslam.eskf.nav_epochs", filter="eskf", path="nav_epochs (bare scan)",
+        bench=BENCH, name=f"jaxslam.{ftype}.nav_epochs", filter=ftype, path="nav_epochs (bare scan)",
         data=data_label, compile_s=lower_s + compile_s, trace_lower_s=lower_s, xla_compile_s=compile_s,
         imu_steps=n, fix_epochs=pb.n_fix_epochs, epochs=E, epoch_len=M, layout_host_s=layout_s,
         max_rel_diff_vs_nav_run=_max_rel_diff(out, ref_out), pos_rmse_m=rmse,
         finite=bool(np.all(np.isfinite(np.asarray(out.final.P)))),
     )
-    print(f"# nav_epochs: {E} epochs x {M} slots, layout {layout_s:.2f} s (host), largest difference "
-          f"from nav.run {row['max_rel_diff_vs_nav_run']:.1e} of the field scale")
-    c = Contender(row["name"], lambda: _run_epochs(pb.params, fs0, lay), n, row, reps=_reps(n))
-    return c, dict(layout=lay, fn=_run_epochs)
+    print(f"# {ftype} nav_epochs: {E} epochs x {M} slots, layout {layout_s:.2f} s (host), largest "
+          f"difference from nav.run {row['max_rel_diff_vs_nav_run']:.1e} of the field scale")
+    c = Contender(row["name"], lambda: fn(pb.params, fs0, lay), n, row, reps=_reps(n))
+    return c, dict(layout=lay, fn=fn, core=core)
 
 
 # ============================================================================================
@@ -898,7 +903,7 @@ def profile_jaxslam(pb: Problem, ftype: str, ex: dict, bare_us_row: float, rf_s:
         sub_np = {kk: v[:nb] for kk, v in tl.arrays().items()}
         lay = nav_epochs.build_epoch_layout(sub_np, pb.cfg.filter.covariance_interval_s, params.mode)
         fn = ex["epochs"]["fn"]
-        aot_compile(fn, params, fs0, lay)
+        aot_compile(_run_epochs, params, fs0, lay, core=ex["epochs"]["core"])
         wall(fn, params, fs0, lay)
         best_e = min(wall_cpu(fn, params, fs0, lay)[2] for _ in range(k + 2))
         tr = _trace_thunks(fn, (params, fs0, lay), n_sub)
@@ -1071,6 +1076,9 @@ def main(argv=None) -> int:
         ratio("dynamax / ukfm run_filter", "dynamax.ukf", f"{U}.run_filter", 1.0)
     if f"{E}.nav_epochs" in by:
         ratio("eskf nav.run / nav_epochs, bare scans", f"{E}.nav_run", f"{E}.nav_epochs", nan)
+    if f"{U}_preint.nav_epochs" in by:
+        ratio("ukfm preintegrated nav.run / nav_epochs, bare scans", f"{U}_preint.nav_run",
+              f"{U}_preint.nav_epochs", nan)
     ratio("ukfm / eskf, bare scan", f"{U}.nav_run", f"{E}.nav_run", nan)
     ratio("ukfm steps / preintegrated, bare scan", f"{U}.nav_run", f"{U}_preint.nav_run", nan)
     ratio("ukfm steps / preintegrated, run_filter", f"{U}.run_filter", f"{U}_preint.run_filter", nan)

@@ -122,6 +122,10 @@ class FilterConfig:
     # mean at every step, the sigma points once per covariance_interval_s and before every
     # update, through the IMU preintegration; jaxslam.filters.nav_ukfm.PreintPending)
     ukfm_propagation: str = "steps"
+    # preintegrated UKF-M driver: "epochs" (one scan step per GNSS epoch, the epoch's
+    # preintegration parallel in time; jaxslam.filters.nav_epochs) or "slots" (one per IMU
+    # sample); same result
+    ukfm_engine: str = "epochs"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -296,6 +300,8 @@ def _validate(cfg: Config) -> Config:
         raise ConfigError(f"smoother.max_keyframe_gap_s: must be finite and > 0, got {sm.max_keyframe_gap_s}")
     if cfg.filter.type not in ("ukfm", "eskf"):
         raise ConfigError(f"filter.type: must be 'ukfm' or 'eskf', got {cfg.filter.type!r}")
+    if cfg.filter.ukfm_engine not in ("epochs", "slots"):
+        raise ConfigError(f"filter.ukfm_engine: must be 'epochs' or 'slots', got {cfg.filter.ukfm_engine!r}")
     if cfg.filter.eskf_engine not in ("epochs", "slots"):
         raise ConfigError(f"filter.eskf_engine: must be 'epochs' or 'slots', got {cfg.filter.eskf_engine!r}")
     if cfg.filter.ukf_weights not in ("unscented", "symmetric"):

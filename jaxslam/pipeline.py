@@ -287,11 +287,14 @@ def _core(
 
         if cov_interval <= 0.0:
             return nav.FilterCore(predict=eskf.predict, update=eskf.update, name="eskf")
+        from jaxslam.filters import nav_epochs
+
         return nav.FilterCore(
             predict=functools.partial(eskf.predict_deferred, interval_s=cov_interval),
             update=eskf.update,
             name="eskf",
             flush=eskf.flush,
+            epochs=nav_epochs.ESKF_STAGE,
         )
     if filter_type == "ukfm":
         from jaxslam.filters import nav_ukfm
@@ -306,22 +309,24 @@ def _run_chunk(core, params, fs0, arrays):
 
 
 @jax.jit
-def _run_epochs_chunk(params, fs0, layout):
+def _run_epochs_chunk(core, params, fs0, layout):
     from jaxslam.filters import nav_epochs
 
-    return nav_epochs.run_epochs(params, fs0, layout)
+    return nav_epochs.run_epochs(params, fs0, layout, core=core)
 
 
 def uses_epoch_engine(cfg: Config, core: nav.FilterCore) -> bool:
     """Whether ``core`` runs by the epoch engine of :mod:`jaxslam.filters.nav_epochs` (in
-    :func:`run_filter` and the tuning objectives): the deferred-covariance ESKF with
-    ``filter.eskf_engine == "epochs"``."""
-    return core.name == "eskf" and cfg.filter.eskf_engine == "epochs" and core.flush is not nav._identity
+    :func:`run_filter` and the tuning objectives): a core with an epoch stage (the
+    deferred-covariance ESKF, the preintegrated UKF-M) whose engine key
+    (``filter.eskf_engine`` / ``filter.ukfm_engine``) is "epochs"."""
+    engine = cfg.filter.eskf_engine if core.name == "eskf" else cfg.filter.ukfm_engine
+    return core.epochs is not None and engine == "epochs"
 
 
-def _epoch_runner(cfg: Config, params: nav.NavFilterParams, tl: Timeline, C: int):
+def _epoch_runner(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams, tl: Timeline, C: int):
     """``run(fs, chunk) -> RunOutput`` over :mod:`jaxslam.filters.nav_epochs` (equal to
-    ``_run_chunk`` with the deferred ESKF): epoch length, flush rows and records per epoch are
+    ``_run_chunk`` with ``core``, the deferred ESKF or the preintegrated UKF-M): epoch length, flush rows and records per epoch are
     the largest any of the mission's chunks needs (a first pass over the chunks' layouts, one
     chunk at a time), and so are the epochs per chunk (rounded up to a multiple of
     ``EPOCH_MULTIPLE``): every chunk of a mission, the short last one included, runs one
@@ -343,7 +348,7 @@ def _epoch_runner(cfg: Config, params: nav.NavFilterParams, tl: Timeline, C: int
 
     def run(fs, chunk):
         lay = nav_epochs.build_epoch_layout(_pad_blocks(chunk, C), **kw, **shape)
-        return _run_epochs_chunk(params, fs, lay)
+        return _run_epochs_chunk(core, params, fs, lay)
 
     return run
 
@@ -400,7 +405,7 @@ def run_filter(
         bar = tqdm(
             total=n_blocks, desc=f"{ftype} {log.source}", unit="epoch", leave=False, disable=None
         )
-    run_epochs = _epoch_runner(cfg, params, tl, C) if uses_epoch_engine(cfg, core) else None
+    run_epochs = _epoch_runner(cfg, core, params, tl, C) if uses_epoch_engine(cfg, core) else None
     for s in range(0, n_blocks, C):
         chunk = tl.arrays(s, s + C)  # dense for this chunk only
         m = chunk["dt"].shape[0]

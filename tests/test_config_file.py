@@ -64,6 +64,7 @@ NON_DEFAULT = {
     "filter.covariance_interval_s": 0.02,
     "filter.eskf_engine": "slots",
     "filter.ukfm_propagation": "preintegrated",
+    "filter.ukfm_engine": "slots",
     "output.rate_hz": 5.0,
     "sonar.topic": "/auv/sidescan",
     "sonar.lever_arm_frd": [0.5, 0.0, 0.3],
@@ -296,6 +297,7 @@ def test_unknown_key_names_key_and_file(tmp_path, text, words):
         ("imu:\n  orientation_yaw_sigma_deg: -1\n", "imu.orientation_yaw_sigma_deg"),
         ("imu:\n  orientation_yaw_rate_hz: 0\n", "imu.orientation_yaw_rate_hz"),
         ("filter:\n  eskf_engine: fast\n", "filter.eskf_engine"),
+        ("filter:\n  ukfm_engine: fast\n", "filter.ukfm_engine"),
         (
             "gnss:\n  mode: position_heading\n  primary:\n    lever_arm_frd: [0, 0, 0]\n"
             "  secondary:\n    lever_arm_frd: [0, 0, 0]\n",

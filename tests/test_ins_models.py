@@ -206,3 +206,26 @@ def test_van_loan_auto_is_exact_for_short_and_long_steps(dt):
     F1, Q1 = jax.jit(discretize.van_loan_auto)(A, Q, jnp.asarray(dt))
     assert float(np.abs(F1 - F0).max() / np.abs(F0).max()) < 1e-11
     assert float(np.abs(Q1 - Q0).max() / np.abs(Q0).max()) < 1e-11
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-3, 0.3, 2.5])
+def test_eskf_reset_jacobian_closed_form_equals_autodiff(scale):
+    """``eskf.reset_jacobian`` (identity with ``J_l(dtheta)`` on the attitude block) equals the
+    forward-mode Jacobian of ``local(x (+) dx, x (+) d)`` at ``d = dx`` that ``eskf.update`` used
+    before, to 1e-13, from a zero correction to 2.5 rad; and a central difference of the
+    same map to 1e-7."""
+    from jaxslam.filters import eskf
+
+    rng = np.random.default_rng(int(scale * 1e3) + 3)
+    x = _state(rng)
+    dx = jnp.asarray(rng.normal(size=15))
+    dx = dx.at[6:9].set(dx[6:9] / jnp.linalg.norm(dx[6:9]) * scale)
+    x_plus = ins.retract(x, dx)
+    f = lambda d: ins.local(x_plus, ins.retract(x, d))  # noqa: E731
+    ad = np.asarray(jax.jacfwd(f)(dx))
+    G = np.asarray(eskf.reset_jacobian(dx))
+    np.testing.assert_allclose(G, ad, rtol=0, atol=1e-13)
+    h = 1e-6
+    fd = np.stack([(np.asarray(f(dx + h * e)) - np.asarray(f(dx - h * e))) / (2 * h) for e in np.eye(15)], 1)
+    np.testing.assert_allclose(G, fd, rtol=0, atol=1e-7)
+    assert np.abs(G - np.eye(15)).max() >= (0.3 * scale if scale < 1 else 0.1)  # not the identity

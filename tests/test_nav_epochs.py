@@ -8,6 +8,7 @@ covariances of 1e-8 m^2); booleans exactly. Measured differences are ~1e-13 of t
 (rounding of the different summation orders only)."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -18,14 +19,20 @@ import jaxslam  # noqa: F401
 from _mc import noisy_log, truth_run
 from jaxslam import pipeline
 from jaxslam.config import Config, FilterConfig, GnssConfig, InitialConfig
-from jaxslam.filters import eskf, nav, nav_epochs
-from jaxslam.filters.eskf import PendingCov
+from jaxslam.filters import eskf, nav, nav_epochs, nav_ukfm
+from jaxslam.filters.eskf import FilterState, PendingCov
 from jaxslam.lie import so3
 from jaxslam.models import ins
 from jaxslam.models.discretize import van_loan_auto
 
 RTOL = 1e-9
 ATOL_REL = 1e-9  # absolute tolerance as a fraction of the field's largest magnitude
+# The preintegrated UKF-M is compared at 1e-7: its sigma points (alpha = 1e-3) sit ~1e-5 m
+# from the mean, so rounding of the state (1e-13 m at 1 km) is amplified into P and the gains.
+# Its own noise floor, measured on this scenario: nav.run from an initial position changed by
+# 1e-15 relative moves the gyro bias by 8e-9, P by 1.1e-10 of their scales - the same size as
+# the epoch engine's differences (bg 6.8e-9, P 1.1e-10).
+TOL = {"eskf": 1e-9, "ukfm": 1e-7}
 
 
 @pytest.fixture(scope="module")
@@ -33,24 +40,33 @@ def scenario():
     return truth_run(duration_s=25.0, static_s=10.0, seed=4)
 
 
-def _close(a, b, what):
+def _close_tol(a, b, what, tol=RTOL):
     a, b = np.asarray(a), np.asarray(b)
     assert a.shape == b.shape, what
     if a.dtype == bool:
         np.testing.assert_array_equal(a, b, err_msg=what)
         return
     scale = float(np.max(np.abs(b))) if b.size else 0.0
-    np.testing.assert_allclose(a, b, rtol=RTOL, atol=ATOL_REL * scale + 1e-300, err_msg=what)
+    np.testing.assert_allclose(a, b, rtol=tol, atol=tol / RTOL * ATOL_REL * scale + 1e-300, err_msg=what)
 
 
-def _assert_same(fast: nav.RunOutput, ref: nav.RunOutput):
+_close = _close_tol
+
+
+def _assert_same(fast: nav.RunOutput, ref: nav.RunOutput, tol=RTOL):
+    _close = functools.partial(_close_tol, tol=tol)
     for name in ("R", "v", "p", "ba", "bg"):
         _close(getattr(fast.states.x, name), getattr(ref.states.x, name), f"states.x.{name}")
         _close(getattr(fast.final.x, name), getattr(ref.final.x, name), f"final.x.{name}")
     _close(fast.states.P, ref.states.P, "states.P")
     _close(fast.final.P, ref.final.P, "final.P")
-    for name in ("SR", "SRf", "T"):
-        _close(getattr(fast.states.pending, name), getattr(ref.states.pending, name), f"pending.{name}")
+    if isinstance(ref.states.pending, PendingCov):
+        for name in ("SR", "SRf", "T"):
+            _close(getattr(fast.states.pending, name), getattr(ref.states.pending, name), f"pending.{name}")
+    else:  # the preintegrated UKF-M's record (x0 and increments), field by field
+        for name, _ in nav_ukfm.PreintPending._LAYOUT:
+            _close(fast.states.pending._get(name), ref.states.pending._get(name), f"pending.{name}")
+            _close(fast.final.pending._get(name), ref.final.pending._get(name), f"final.pending.{name}")
     assert len(fast.diag) == len(ref.diag)
     for j, (d1, d2) in enumerate(zip(fast.diag, ref.diag)):
         for name in ("innovation", "S", "nis", "loglik", "accepted", "attempted"):
@@ -84,10 +100,14 @@ def _add_yaw_stream(arrays, slot_stamp_ns, truth, every=7, sigma=0.01, seed=0):
     return out
 
 
-def _run_both(log, cfg, pad_blocks=0, epoch_len=None, yaw=False):
+def _run_both(log, cfg, pad_blocks=0, epoch_len=None, yaw=False, filter_type="eskf"):
+    """``nav.run`` and ``run_epochs`` of the same deferred core (the ESKF, or the UKF-M with
+    ``ukfm_propagation: preintegrated``) on ``log``."""
+    if filter_type == "ukfm":
+        cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, ukfm_propagation="preintegrated"))
     prep = pipeline.prepare(log, cfg)
     params = pipeline.nav_params(cfg, prep)
-    core = pipeline.make_core("eskf", cfg)
+    core = pipeline.make_core(filter_type, cfg)
     fs0 = pipeline.initial_filter_state(
         prep, jnp.asarray(cfg.imu.initial_accel_bias), jnp.asarray(cfg.imu.initial_gyro_bias), deferred=True
     )
@@ -104,16 +124,18 @@ def _run_both(log, cfg, pad_blocks=0, epoch_len=None, yaw=False):
     lay = nav_epochs.build_epoch_layout(
         arrays, cfg.filter.covariance_interval_s, params.mode, n_epochs=lay.dt.shape[0] + 3, **kw
     )
-    fast = jax.jit(nav_epochs.run_epochs)(params, fs0, lay)
-    _assert_diagnostics_only_run(params, fs0, lay, fast)
+    fast = jax.jit(nav_epochs.run_epochs, static_argnames="core")(params, fs0, lay, core=core)
+    _assert_diagnostics_only_run(params, fs0, lay, fast, core)
     return fast, ref, lay, arrays
 
 
-def _assert_diagnostics_only_run(params, fs0, lay, full: nav.RunOutput):
+def _assert_diagnostics_only_run(params, fs0, lay, full: nav.RunOutput, core=None):
+    _close = functools.partial(_close_tol, tol=TOL[core.name if core is not None else "eskf"])
     """``run_epochs(records=False)`` (what the tuning objectives run): per epoch the diagnostics
     of the full run's update slot (zeros and ``attempted`` False for epochs without one), the
     same total log-likelihood and final state, no block states."""
-    lean = jax.jit(nav_epochs.run_epochs, static_argnames="records")(params, fs0, lay, records=False)
+    lean = jax.jit(nav_epochs.run_epochs, static_argnames=("records", "core"))(
+        params, fs0, lay, records=False, core=core)
     assert lean.states is None
     slot = np.asarray(lay.diag_slot)
     real = slot < lay.B * lay.K
@@ -132,7 +154,8 @@ def _assert_diagnostics_only_run(params, fs0, lay, full: nav.RunOutput):
     _close(lean.final.P, full.final.P, "lean final.P")
 
 
-def test_positions_dropout_offset_stamps_gating_padding(scenario):
+@pytest.mark.parametrize("filter_type", ["eskf", "ukfm"])
+def test_positions_dropout_offset_stamps_gating_padding(scenario, filter_type):
     """Mode "positions", two antennas, Earth rotation on, message covariances; the secondary
     antenna stamped 2.5 ms after the IMU samples (GNSS-only slots, single-antenna update slots);
     a 4 s dropout of both (epochs without a fix); 5 m outliers on the primary (gated); 7 no-op
@@ -154,17 +177,18 @@ def test_positions_dropout_offset_stamps_gating_padding(scenario):
         filter=dataclasses.replace(FilterConfig(), earth_rotation=True),
         initial=dataclasses.replace(InitialConfig(), sigma_accel_bias=0.01, sigma_gyro_bias=2e-4),
     )
-    fast, ref, lay, arrays = _run_both(log, cfg, pad_blocks=7, epoch_len=24)
+    fast, ref, lay, arrays = _run_both(log, cfg, pad_blocks=7, epoch_len=24, filter_type=filter_type)
     d = ref.diag[0]
     assert np.any(np.asarray(d.attempted) & ~np.asarray(d.accepted))  # the outliers were gated
     assert np.any(~np.asarray(lay.fix_has).any(axis=1))  # epochs without a fix (the dropout)
     one = arrays["has"].sum(-1) == 1
     assert one.any()  # single-antenna update slots
-    _assert_same(fast, ref)
+    _assert_same(fast, ref, TOL[filter_type])
 
 
 @pytest.mark.skipif(not hasattr(nav.NavFilterParams, "yaw_aiding"), reason="no yaw aiding in nav")
-def test_position_heading_with_secondary_dropout_and_yaw_aiding(scenario):
+@pytest.mark.parametrize("filter_type", ["eskf", "ukfm"])
+def test_position_heading_with_secondary_dropout_and_yaw_aiding(scenario, filter_type):
     """Mode "position_heading": primary position + baseline heading; the secondary drops out
     for 3 s (primary-only updates, no heading), the primary for 2 s later (secondary-only slots:
     no GNSS update in this mode); AHRS yaw aiding on every 7th slot (updates between fixes,
@@ -179,12 +203,12 @@ def test_position_heading_with_secondary_dropout_and_yaw_aiding(scenario):
         gnss=dataclasses.replace(GnssConfig(), mode="position_heading"),
         initial=dataclasses.replace(InitialConfig(), sigma_accel_bias=0.01, sigma_gyro_bias=2e-4),
     )
-    fast, ref, lay, arrays = _run_both(log, cfg, yaw=True)
+    fast, ref, lay, arrays = _run_both(log, cfg, yaw=True, filter_type=filter_type)
     assert len(ref.diag) == 3 and ref.diag[1].innovation.shape[-1] == 1
     assert np.asarray(ref.diag[2].accepted).sum() > 100  # yaw updates applied
     has = arrays["has"]
     assert np.any(has[..., 0] & ~has[..., 1]) and np.any(~has[..., 0] & has[..., 1])
-    _assert_same(fast, ref)
+    _assert_same(fast, ref, TOL[filter_type])
 
 
 def test_nominal_prefix_equals_sequential_steps():
@@ -246,8 +270,10 @@ def test_layout_rejects_non_deferred_and_mode_mismatch(scenario):
         nav_epochs.run_epochs(params, fs0, lay)
 
 
-def test_run_filter_engines_agree():
-    """``pipeline.run_filter`` with ``filter.eskf_engine`` "epochs" (the default) and "slots" on a
+@pytest.mark.parametrize("filter_type", ["eskf", "ukfm"])
+def test_run_filter_engines_agree(filter_type):
+    """``pipeline.run_filter`` with ``filter.eskf_engine`` (ESKF) or ``filter.ukfm_engine``
+    (UKF-M with ``ukfm_propagation: preintegrated``) "epochs" (the default) and "slots" on a
     40 s mission with a GNSS dropout, in several chunks (so the carried state, the per-chunk
     layouts with the mission's fixed epoch shape and the padded last chunk are exercised):
     the solutions agree field by field, and the chunks share one compilation."""
@@ -259,12 +285,15 @@ def test_run_filter_engines_agree():
         keep = ~(((fx.stamp_ns - t0) * 1e-9 > 22.0) & ((fx.stamp_ns - t0) * 1e-9 < 27.0))
         g[role] = dataclasses.replace(fx, stamp_ns=fx.stamp_ns[keep], lla=fx.lla[keep], cov_ned=fx.cov_ned[keep])
     log = dataclasses.replace(log, gnss=g)
-    base = Config(filter=dataclasses.replace(FilterConfig(), type="eskf"))
+    base = Config(filter=dataclasses.replace(FilterConfig(), type=filter_type, ukfm_propagation="preintegrated"))
+    key = f"{filter_type}_engine"
+    tol = TOL[filter_type]
+    _close = functools.partial(_close_tol, tol=tol)
     sols = {}
     pipeline._run_epochs_chunk.clear_cache()
     for engine in ("epochs", "slots"):
-        cfg = dataclasses.replace(base, filter=dataclasses.replace(base.filter, eskf_engine=engine))
-        sols[engine] = pipeline.run_filter(log, cfg, filter_type="eskf", progress=False, chunk_blocks=64)
+        cfg = dataclasses.replace(base, filter=dataclasses.replace(base.filter, **{key: engine}))
+        sols[engine] = pipeline.run_filter(log, cfg, filter_type=filter_type, progress=False, chunk_blocks=64)
     a, b = sols["epochs"], sols["slots"]
     assert a.stamp_ns.size > 3 * 64  # several chunks
     assert a.stamp_ns.size % 64 != 1  # the last chunk is short
@@ -277,4 +306,55 @@ def test_run_filter_engines_agree():
     for s in b.sensors:
         for name in ("innovation", "nis", "accepted"):
             _close(getattr(a.sensors[s], name), getattr(b.sensors[s], name), f"{s}.{name}")
-    assert abs(a.loglik - b.loglik) <= 1e-9 * abs(b.loglik)
+    assert abs(a.loglik - b.loglik) <= tol * abs(b.loglik)
+
+
+def test_ukfm_epoch_segments_equal_sequential_preintegration():
+    """``nav_ukfm.epoch_segments`` (every flush segment of an epoch parallel in time: prefix
+    product, closed-form error transitions, one-hot sums) equals ``preint_step`` slot by slot
+    with a restart at each flush, field by field to 1e-12 of the field's scale: a segment that
+    continues a carried-in record (7 samples before the epoch), segments of 11, 11 and 14
+    slots, a split step, ``dt = 0`` padding in the tail, an unused row; Earth rate and
+    Gauss-Markov biases on."""
+    rng = np.random.default_rng(0)
+    M, S = 40, 4
+    noise = ins.ImuNoise(*[jnp.asarray(v) for v in (2e-3, 1e-4, 3e-4, 2e-6, 1 / 300.0, 1 / 700.0)])
+    p = ins.InsParams(noise=noise, gravity_ned=jnp.array([0.0, 0.0, 9.81]),
+                      earth_rate_ned=jnp.array([5.2e-5, 0.0, -5.1e-5]))
+    x = ins.NavState(R=so3.exp(jnp.array([0.1, -0.2, 2.0])), v=jnp.array([2.0, -1.0, 0.1]),
+                     p=jnp.array([1200.0, -800.0, 3.0]), ba=jnp.array([0.01, -0.02, 0.005]),
+                     bg=jnp.array([1e-4, -2e-4, 3e-4]))
+    g_acc = np.array([0.0, 0.0, -9.81])
+    pend = nav_ukfm.PreintPending.start(x)
+    for _ in range(7):  # the record carried into the epoch
+        g, a = jnp.asarray(rng.normal(0, 0.3, 3)), jnp.asarray(rng.normal(0, 1, 3) + g_acc)
+        pend = nav_ukfm.preint_step(pend, x, g, a, 0.005, p)
+        x = ins.propagate(x, g, a, 0.005, p)
+    fs = FilterState(x=x, P=jnp.eye(15) * 1e-4, pending=pend)
+    gyro = jnp.asarray(rng.normal(0, 0.3, (M, 3)))
+    acc = jnp.asarray(rng.normal(0, 1, (M, 3)) + g_acc)
+    dt = np.r_[np.full(M - 5, 0.005), 0.0025, 0.0025, 0.0, 0.0, 0.0]
+    fl = np.zeros(M, bool)
+    fl[[10, 21, 35]] = True
+    seg = np.cumsum(fl) - fl
+    seg[M - 3:] = fl.sum()
+    ep = dict(dt=jnp.asarray(dt), gyro=gyro, accel=acc, seg=jnp.asarray(seg), n_flush=jnp.asarray(fl.sum()))
+    xs = nav_epochs.nominal_prefix(fs.x, gyro, acc, jnp.asarray(dt), p)
+    packed = jax.jit(nav_ukfm.epoch_segments, static_argnums=4)(fs, ep, xs, p, S)
+    refs, pd, xk = [], pend, fs.x
+    for k in range(M):
+        pd = nav_ukfm.preint_step(pd, xk, gyro[k], acc[k], dt[k], p)
+        xk = ins.propagate(xk, gyro[k], acc[k], dt[k], p) if dt[k] > 0 else xk
+        if fl[k]:
+            refs.append(pd)
+            pd = nav_ukfm.PreintPending.start(xk)
+    refs.append(pd)
+    assert len(refs) == S  # 3 flushed segments and the tail; row S is unused
+    for r, ref in enumerate(refs):
+        got = nav_ukfm.PreintPending(packed[r])
+        assert float(ref.T) > 0.0
+        for name, _ in nav_ukfm.PreintPending._LAYOUT:
+            a, b = np.asarray(got._get(name)), np.asarray(ref._get(name))
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max() + 1e-300,
+                                       err_msg=f"row {r} {name}")
+    assert float(nav_ukfm.PreintPending(packed[S]).T) == 0.0

@@ -37,6 +37,7 @@ __all__ = [
     "predict_deferred",
     "flush",
     "update",
+    "reset_jacobian",
     "discrete_process_noise",
     "constant_noise_cov",
     "pending_dynamics",
@@ -193,6 +194,17 @@ def flush(fs: FilterState, params: ins.InsParams) -> FilterState:
     return jax.lax.cond(pend.T > 0.0, do, lambda f: f, fs)
 
 
+def reset_jacobian(dx: Float[Array, "15"]) -> Float[Array, "15 15"]:
+    """``G = d local(x (+) dx, x (+) d) / d d`` at ``d = dx``: the identity except the attitude
+    block ``J_l(dtheta)`` (``Exp(dtheta + e) Exp(-dtheta) = Exp(J_l(dtheta) e)`` to first order,
+    left perturbation; the other components are additive). Closed form of the forward-mode
+    Jacobian of :func:`jaxslam.models.ins.local` after :func:`~jaxslam.models.ins.retract`
+    (tests: equal to it to 1e-13), which costs 15 tangent copies of an SO(3) exp and log per
+    update."""
+    G = jnp.eye(ins.ERROR_DIM, dtype=dx.dtype)
+    return G.at[6:9, 6:9].set(so3.jac_left(dx[6:9]))
+
+
 def update(
     fs: FilterState,
     h: Callable[[ins.NavState], Array],
@@ -224,7 +236,7 @@ def update(
     x_plus = ins.retract(x, dx)
     IKH = jnp.eye(ins.ERROR_DIM) - K @ H
     P_plus = IKH @ P @ IKH.T + K @ R @ K.T
-    Greset = jax.jacfwd(lambda d: ins.local(x_plus, ins.retract(x, d)))(dx)
+    Greset = reset_jacobian(dx)
     P_plus = symmetrize(Greset @ P_plus @ Greset.T)
     new = FilterState(x=x_plus, P=P_plus, pending=fs.pending)
     out = jax.tree_util.tree_map(lambda a, b: jnp.where(accepted, a, b), new, fs)

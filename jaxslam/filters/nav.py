@@ -16,7 +16,7 @@ GNSS per event (sequential updates; exact for independent antenna noises):
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Optional
 
 import equinox as eqx
 import jax
@@ -28,7 +28,7 @@ from jaxslam.filters.eskf import FilterState, UpdateResult
 from jaxslam.models import gnss as gnss_model
 from jaxslam.models import ins  # noqa: F401 (annotations)
 
-__all__ = ["GnssParams", "NavFilterParams", "FilterCore", "step", "run", "RunOutput"]
+__all__ = ["GnssParams", "NavFilterParams", "EpochStage", "FilterCore", "step", "run", "RunOutput"]
 
 
 class GnssParams(eqx.Module):
@@ -62,18 +62,37 @@ def _identity(fs, params=None):
     return fs
 
 
+class EpochStage(eqx.Module):
+    """What the epoch engine (:func:`jaxslam.filters.nav_epochs.run_epochs`) needs of a core
+    that defers its covariance propagation: the covariance flushes of one epoch and the
+    ``pending`` record of a freshly flushed state.
+
+    ``covariance(fs, ep, xs, ins_params, S) -> (hist, P, pending)``: ``fs`` the state at the
+    epoch start, ``ep`` the epoch's slots (``dt`` (M,), ``gyro``, ``accel`` (M, 3), ``seg``
+    (M,) flush segment of each slot, ``n_flush``), ``xs`` the M + 1 nominal states (leading
+    axis); returns ``P`` at the epoch start and after each of the ``S`` flush rows (a list of
+    S + 1, rows ``>= n_flush`` repeat the last), ``P`` after the epoch's flushes and the pending
+    record carried out (the segment after the last flush). ``empty_pending(x)``: the pending
+    record right after a flush at the states ``x`` (leading axis B)."""
+
+    covariance: Callable = eqx.field(static=True)
+    empty_pending: Callable = eqx.field(static=True)
+
+
 class FilterCore(eqx.Module):
     """A filter as pure functions (ESKF or UKF-M): ``predict``, ``update``,
     ``flush(state, ins_params)`` (makes ``P`` current; identity unless the core defers
     covariance propagation) and ``init(state)`` (gives the initial state the ``pending`` record
     the core needs, e.g. the preintegrated UKF-M's; identity for the others, applied by
-    :func:`run`)."""
+    :func:`run`); ``epochs``: the core's :class:`EpochStage` when it can run by the epoch
+    engine (the deferred ESKF, the preintegrated UKF-M), else None."""
 
     predict: Callable = eqx.field(static=True)
     update: Callable = eqx.field(static=True)
     name: str = eqx.field(static=True)
     flush: Callable = eqx.field(static=True, default=_identity)
     init: Callable = eqx.field(static=True, default=_identity)
+    epochs: Optional[EpochStage] = eqx.field(static=True, default=None)
 
 
 class RunOutput(eqx.Module):

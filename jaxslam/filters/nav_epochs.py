@@ -1,5 +1,14 @@
-"""ESKF over GNSS epochs: the result of :func:`jaxslam.filters.nav.run` with the deferred-covariance
-ESKF core, with one scan step per GNSS epoch instead of one per IMU sample.
+"""Deferred-covariance filters over GNSS epochs: the result of :func:`jaxslam.filters.nav.run` with
+the deferred-covariance ESKF core (or the preintegrated UKF-M's, below), with one scan step per
+GNSS epoch instead of one per IMU sample.
+
+The driver is generic over a core's :class:`jaxslam.filters.nav.EpochStage` (step 2 below): the
+ESKF's is :data:`ESKF_STAGE`; the UKF-M with ``ukfm_propagation: preintegrated`` has the same
+three properties (the mean does not read ``P``, its flushes happen on the same schedule, a flush
+depends only on its segment's IMU samples, the mean and ``P``), and its stage
+(:func:`jaxslam.filters.nav_ukfm.make_epoch_stage`) computes the IMU preintegration of every
+flush segment at once (:func:`jaxslam.filters.nav_ukfm.epoch_segments`), then propagates the
+sigma points through each segment in order. The text below describes the ESKF.
 
 Why it is the same filter
 -------------------------
@@ -78,6 +87,7 @@ __all__ = [
     "nominal_prefix",
     "nominal_sequential",
     "run_epochs",
+    "ESKF_STAGE",
 ]
 
 
@@ -503,6 +513,39 @@ def _segment_flushes(SR, SRf, T, params: ins.InsParams):
     return jax.lax.cond(jnp.all(small), lambda FQ: FQ, pade, (F, Qd))
 
 
+def _eskf_covariance(fs: FilterState, ep: dict, xs: ins.NavState, p_ins: ins.InsParams, S: int):
+    """The deferred ESKF's :class:`jaxslam.filters.nav.EpochStage` covariance: the pending sums of
+    every flush segment at once (one-hot product; row 0 also gets the sums carried in), their
+    ``(F, Qd)`` batched, then ``P <- sym(F P F^T + Qd)`` for the rows in order."""
+    dt = ep["dt"]
+    R = xs.R[:-1]
+    Rf = _kins.mv(R, ep["accel"] - xs.ba[:-1])
+    contrib = jnp.concatenate([R.reshape(-1, 9) * dt[:, None], Rf * dt[:, None], dt[:, None]], axis=1)
+    onehot = (ep["seg"][None, :] == jnp.arange(S + 1)[:, None]).astype(dt.dtype)
+    pend = fs.pending
+    carry_in = jnp.concatenate([pend.SR.reshape(9), pend.SRf, pend.T[None]])
+    sums = onehot @ contrib + jnp.zeros((S + 1, 13), dt.dtype).at[0].set(carry_in)  # (S + 1, 13)
+    SR, SRf, T = sums[:S, :9].reshape(S, 3, 3), sums[:S, 9:12], sums[:S, 12]
+    F, Qd = _segment_flushes(SR, SRf, T, p_ins)
+    P = fs.P
+    hist = [P]
+    for r in range(S):
+        Pn = symmetrize(F[r] @ P @ F[r].T + Qd[r])
+        P = jnp.where(r < ep["n_flush"], Pn, P)
+        hist.append(P)
+    out_row = sums[ep["n_flush"]]
+    pend_out = PendingCov(SR=out_row[:9].reshape(3, 3), SRf=out_row[9:12], T=out_row[12])
+    return hist, P, pend_out
+
+
+def _eskf_empty_pending(x: ins.NavState) -> PendingCov:
+    B = x.v.shape[0]
+    return jax.tree_util.tree_map(lambda z: jnp.broadcast_to(z, (B,) + z.shape), PendingCov.zeros(x.v.dtype))
+
+
+ESKF_STAGE = nav.EpochStage(covariance=_eskf_covariance, empty_pending=_eskf_empty_pending)
+
+
 def _no_predict(fs, gyro, accel, dt, params):
     return fs
 
@@ -551,11 +594,15 @@ def run_epochs(
     unroll: int = 1,
     checkpoint: bool = False,
     records: bool = True,
+    core: nav.FilterCore | None = None,
 ) -> nav.RunOutput:
-    """The deferred-covariance ESKF over an :class:`EpochLayout`: equal to
-    ``nav.run(core, params, fs0, arrays)`` for ``core = pipeline.make_core("eskf", cfg)`` with
+    """A deferred-covariance filter over an :class:`EpochLayout`: equal to
+    ``nav.run(core, params, fs0, arrays)`` for ``core = pipeline.make_core(..., cfg)`` with
     ``covariance_interval_s = layout.interval_s`` (pure, jit-able; ``fs0.pending`` must hold
-    ``pending_t0`` of the layout). unroll: epochs per iteration of the scan; checkpoint:
+    ``pending_t0`` of the layout). core: a core with an :class:`~jaxslam.filters.nav.EpochStage`
+    (``core.epochs``; ``core.init`` is applied to ``fs0`` as ``nav.run`` does); None: the
+    deferred ESKF (:data:`ESKF_STAGE`), the preintegrated UKF-M's is
+    :func:`jaxslam.filters.nav_ukfm.make_core`'s. unroll: epochs per iteration of the scan; checkpoint:
     rematerialise each epoch in reverse mode (``jax.checkpoint`` of the scan body: reverse-mode
     memory is then the carried state per epoch, ~2 kB, instead of every intermediate).
     records: False for the objectives of tuning, which read only the updates: then no block-end
@@ -566,14 +613,20 @@ def run_epochs(
     if params.mode != layout.mode or yaw != layout.yaw_aiding:
         raise ValueError(f"layout built for mode {layout.mode!r} (yaw aiding {layout.yaw_aiding}), "
                          f"params have {params.mode!r} (yaw aiding {yaw})")
+    if core is None:
+        core = nav.FilterCore(predict=_no_predict, update=eskf.update, name="eskf", epochs=ESKF_STAGE)
+    if core.epochs is None:
+        raise ValueError(f"core {core.name!r} has no epoch stage (nav.FilterCore.epochs)")
+    stage = core.epochs
+    fs0 = core.init(fs0)
     if fs0.pending is None:
         raise ValueError("fs0 needs pending sums (deferred-covariance ESKF state)")
     p_ins = params.ins
     S = layout.n_segments
     n_ant = layout.fix_has.shape[1]
-    # the update slot's flush is already in the segment rows (its pending sums are zero when the
-    # updates run, so ``eskf.flush`` there would be the identity): no flush in the update core
-    upd_core = nav.FilterCore(predict=_no_predict, update=eskf.update, name="eskf")
+    # the update slot's flush is already in the segment rows (its pending record is empty when
+    # the updates run, so the core's flush there would be the identity): no flush in the update core
+    upd_core = nav.FilterCore(predict=_no_predict, update=core.update, name=core.name)
     upd_step = nav._slot_step(upd_core, params, n_ant)
     J = layout.rec_x.shape[1]
 
@@ -582,27 +635,11 @@ def run_epochs(
     def epoch(fs: FilterState, rows: tuple[Array, Array]):
         ep = _unpack_epoch(rows, M, n_ant, J)
         xs = nominal_prefix(fs.x, ep["gyro"], ep["accel"], ep["dt"], p_ins)
-        dt = ep["dt"]
-        R = xs.R[:-1]
-        Rf = _kins.mv(R, ep["accel"] - xs.ba[:-1])
-        contrib = jnp.concatenate([R.reshape(-1, 9) * dt[:, None], Rf * dt[:, None], dt[:, None]], axis=1)
-        onehot = (ep["seg"][None, :] == jnp.arange(S + 1)[:, None]).astype(dt.dtype)
-        pend = fs.pending
-        carry_in = jnp.concatenate([pend.SR.reshape(9), pend.SRf, pend.T[None]])
-        sums = onehot @ contrib + jnp.zeros((S + 1, 13), dt.dtype).at[0].set(carry_in)  # (S + 1, 13)
-        SR, SRf, T = sums[:S, :9].reshape(S, 3, 3), sums[:S, 9:12], sums[:S, 12]
-        F, Qd = _segment_flushes(SR, SRf, T, p_ins)
-        P = fs.P
-        hist = [P]
-        for r in range(S):
-            Pn = symmetrize(F[r] @ P @ F[r].T + Qd[r])
-            P = jnp.where(r < ep["n_flush"], Pn, P)
-            hist.append(P)
-        out_row = sums[ep["n_flush"]]
-        pend_out = PendingCov(SR=out_row[:9].reshape(3, 3), SRf=out_row[9:12], T=out_row[12])
+        hist, P, pend_out = stage.covariance(fs, ep, xs, p_ins, S)
         x_end = jax.tree_util.tree_map(lambda a: a[-1], xs)
         fs_pre = FilterState(x=x_end, P=P, pending=pend_out)
-        slot = {"dt": jnp.zeros((), dt.dtype), "gyro": ep["fix_gyro"], "accel": jnp.zeros(3, dt.dtype),
+        dtype = ep["dt"].dtype
+        slot = {"dt": jnp.zeros((), dtype), "gyro": ep["fix_gyro"], "accel": jnp.zeros(3, dtype),
                 "y": ep["fix_y"], "cov": ep["fix_cov"], "has": ep["fix_has"]}
         fs_post, diags = upd_step(fs_pre, slot)
         if not records:
@@ -632,13 +669,13 @@ def run_epochs(
                         ba=rec[:, 15:18], bg=rec[:, 18:21])
     all_P = rec[:, 21:].reshape(-1, 15, 15)
 
-    zero_p = PendingCov.zeros(fs0.P.dtype)
-    before_any = layout.block_rec < 0  # blocks before any slot keep fs0's pending sums
+    empty = stage.empty_pending(st_x)
+    before_any = layout.block_rec < 0  # blocks before any slot keep fs0's pending record
 
     def pend_of(z, a):
-        return jnp.where(before_any.reshape((-1,) + (1,) * z.ndim), a[None], z[None])
+        return jnp.where(before_any.reshape((-1,) + (1,) * (z.ndim - 1)), a[None], z)
 
-    pend0 = jax.tree_util.tree_map(pend_of, zero_p, fs0.pending)
+    pend0 = jax.tree_util.tree_map(pend_of, empty, fs0.pending)
     states = FilterState(x=st_x, P=all_P, pending=pend0)
     BK = layout.B * layout.K
     dense = jnp.zeros((BK + 1, pdiag.shape[-1]), pdiag.dtype).at[layout.diag_slot].set(pdiag, mode="drop")

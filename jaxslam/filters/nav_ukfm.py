@@ -21,6 +21,10 @@ and the bias noise are added in closed form, and ``P`` is rebuilt about the prop
 the same weights (:func:`flush_points`). With a flush every IMU step it is the per-step filter
 (to ~1e-9, tests/test_ukfm_preintegrated.py).
 
+By the epoch engine (``filter.ukfm_engine: epochs``, :func:`make_epoch_stage`), the preintegration
+of all flush segments of a GNSS epoch is computed at once (:func:`epoch_segments`), parallel in
+time, instead of sample by sample; the result is the same filter.
+
 No Cholesky jitter (ukfm's ``TOL = 1e-9`` is added to ``P`` at every step there): on this state
 the bias variances are ~1e-12 (rad/s)^2, so a fixed 1e-9 would dominate the bias random walk and
 make the filter grossly conservative; ``safe_cholesky`` still guards semi-definite input.
@@ -35,6 +39,7 @@ import jax.numpy as jnp
 
 from jaxslam.filters import ukfm
 from jaxslam.filters.eskf import FilterState, UpdateResult
+from jaxtyping import Array
 from jaxslam.filters.gaussian import safe_cholesky, symmetrize
 from jaxslam.kernels._sigma import fused_propagate, sigma_offsets, spread_covariance
 from jaxslam.filters.nav import FilterCore
@@ -46,7 +51,7 @@ from jaxslam.models.discretize import discrete_gauss_markov_var
 
 __all__ = [
     "make_core", "process_noise_cov", "propagate_reduced", "PreintPending", "init_preint", "preint_step",
-    "flush_points",
+    "flush_points", "epoch_segments", "make_epoch_stage",
 ]
 
 
@@ -188,7 +193,8 @@ def make_core(
             fs, d = update(fs, h, y, R, **kw)
             return FilterState(x=fs.x, P=fs.P, pending=PreintPending.start(fs.x)), d
 
-        return FilterCore(predict=p_predict, update=p_update, name="ukfm", flush=p_flush, init=init_preint)
+        return FilterCore(predict=p_predict, update=p_update, name="ukfm", flush=p_flush, init=init_preint,
+                          epochs=make_epoch_stage(w_state))
     return FilterCore(predict=predict, update=update, name="ukfm")
 
 
@@ -452,3 +458,154 @@ def make_preint_functions(w_state, interval_s: float):
         return jax.lax.cond(pend.T >= interval_s, lambda f: flush(f, params), lambda f: f, fs)
 
     return predict, flush
+
+
+# ================================================================================================
+# Epoch engine (``jaxslam.filters.nav_epochs.run_epochs``): every flush segment of an epoch at once
+# ================================================================================================
+def _compose_pending(a: PreintPending, b: dict, p_ins: ins.InsParams) -> PreintPending:
+    """``a`` followed by the preintegration ``b`` (fields of :class:`PreintPending` without
+    ``x0``, integrated from the identity over the samples after ``a``'s, with the same mean
+    biases): the same record as continuing ``a`` with :func:`preint_step` over those samples,
+    up to rounding. With ``D = blockdiag(dR_a, dR_a, dR_a)`` and the transition of ``a``'s
+    error over ``b`` ``Phi = [[I, T_b I, -[dR_a dP_b]x], [0, I, -[dR_a dV_b]x], [0, 0, I]]``::
+
+        dR = dR_a dR_b, dV = dV_a + dR_a dV_b, dP = dP_a + dV_a T_b + dR_a dP_b, T = T_a + T_b
+        Sig = Phi Sig_a Phi^T + D Sig_b D^T,  Jb = Phi Jb_a + D Jb_b diag(exp(-T_a / tau))
+        Vw = Vw_a + dR_a Vw_b + T_a dR_a dV_b + 2 T_b dV_a
+        Pw = Pw_a + T_b Vw_a + dR_a Pw_b + T_a dR_a dP_b + T_b^2 dV_a
+        a2 = a2_a + a2_b + T_a^2 T_b + T_a T_b^2
+
+    (``b``'s bias Jacobian is for the bias error at its start, which is ``a``'s decayed over
+    ``T_a``.) An empty ``a`` (the identity, ``T_a = 0``) leaves ``b`` exact."""
+    n = p_ins.noise
+    Ra, Ta = a.dR, a.T
+    Tb = b["T"]
+    RdV, RdP = Ra @ b["dV"], Ra @ b["dP"]
+    I3 = jnp.eye(3, dtype=Ra.dtype)
+    Z = jnp.zeros((3, 3), Ra.dtype)
+    Phi = jnp.concatenate([
+        jnp.concatenate([I3, Tb * I3, -so3.hat(RdP)], 1),
+        jnp.concatenate([Z, I3, -so3.hat(RdV)], 1),
+        jnp.concatenate([Z, Z, I3], 1),
+    ], 0)
+    D = jax.scipy.linalg.block_diag(Ra, Ra, Ra)
+    cb = jnp.repeat(jnp.exp(-jnp.stack([n.inv_tau_a, n.inv_tau_g]) * Ta), 3)
+    return PreintPending.make(
+        x0=a.x0,
+        dR=Ra @ b["dR"],
+        dV=a.dV + RdV,
+        dP=a.dP + a.dV * Tb + RdP,
+        T=Ta + Tb,
+        Jb=Phi @ a.Jb + (D @ b["Jb"]) * cb,
+        Sig=symmetrize(Phi @ a.Sig @ Phi.T + D @ b["Sig"] @ D.T),
+        Vw=a.Vw + Ra @ b["Vw"] + Ta * RdV + 2.0 * Tb * a.dV,
+        Pw=a.Pw + Tb * a.Vw + Ra @ b["Pw"] + Ta * RdP + (Tb * Tb) * a.dV,
+        a2=a.a2 + b["a2"] + Ta * Ta * Tb + Ta * Tb * Tb,
+    )
+
+
+def epoch_segments(fs: FilterState, ep: dict, xs: ins.NavState, p_ins: ins.InsParams, S: int) -> Array:
+    """The :class:`PreintPending` of every flush segment of an epoch at once, packed (S + 1, n)
+    (row r the segment ending at flush r; row 0 continues ``fs.pending``; row ``n_flush`` is the
+    one carried out), equal to :func:`preint_step` slot by slot with a restart at every flush.
+
+    Parallel in time: the per-slot step quantities (:func:`step_jacobians`, with the mean biases
+    of the nominal states ``xs``) are chained in the body frame of the epoch start (``Q_k =
+    Exp(phi_0) .. Exp(phi_{k-1})`` by a prefix product, ``V_k = sum_{i<k} Q_i u_i``, ``P_k =
+    sum_{i<k} (V_i dt_i + Q_i q_i)`` by triangular sums); in that chart the error transition
+    from slot ``k + 1`` to the segment end ``j`` is known in closed form,
+    ``Phi(j, k+1) = [[I, tau I, -[P_j - P_{k+1} - tau V_{k+1}]x], [0, I, -[V_j - V_{k+1}]x],
+    [0, 0, I]]`` (``tau = t_j - t_{k+1}``; the per-step recursion's ``A`` matrices multiply to
+    it), so the segment's noise covariance is the sum ``sum_k H_k diag(q_k) H_k^T`` of
+    ``H_k = Phi(j, k+1) G_k`` and its bias Jacobian ``sum_k H_k diag(c_k)``: one one-hot
+    product over the slots for all segments, rotated into the segment's chart
+    (``blockdiag(Q_s)^T . blockdiag(Q_s)``) at the end. The Earth-rate sums ``Vw, Pw, a2`` are
+    sums over the slots too (``Pw``'s inner sum of ``Vw`` by the time left to the segment end)."""
+    from jaxslam.filters import nav_epochs as ne
+
+    n = p_ins.noise
+    dt = ep["dt"]
+    M = dt.shape[0]
+    dtype = dt.dtype
+    eye = jnp.eye(3, dtype=dtype)
+    f = ep["accel"] - xs.ba[:-1]
+    om = ep["gyro"] - xs.bg[:-1]
+    u, q, E, Uf, Uw, Qf, Qw = jax.vmap(step_jacobians)(f, om, dt)
+    Qin = ne._prefix(ne._bmm, E, eye)  # (M,) Q_{k+1} = E_0 .. E_k
+    Qall = jnp.concatenate([eye[None], Qin])  # (M + 1,) Q_k
+    Qk = Qall[:-1]
+    Qu = _kins.mv(Qk, u)
+    Qq = _kins.mv(Qk, q)
+    tri = jnp.tril(jnp.ones((M + 1, M), dtype), -1)
+    t = tri @ dt  # (M + 1,)
+    V = tri @ Qu
+    Pp = tri @ (V[:-1] * dt[:, None] + Qq)
+    seg = ep["seg"]
+    rows = jnp.arange(S + 1)
+    onehot = (seg[None, :] == rows[:, None]).astype(dtype)  # (S + 1, M)
+    start = jnp.sum(seg[None, :] < rows[:, None], axis=1)  # (S + 1,) state index at the segment start
+    end = jnp.sum(seg[None, :] <= rows[:, None], axis=1)  # state index at its end
+    st, en = start[seg], end[seg]  # (M,) of each slot's segment
+    # noise input G_k (9, 6) in the epoch chart and its transition to the segment end
+    QQf, QQw, QUf, QUw = (ne._bmm(Qk, X) for X in (Qf, Qw, Uf, Uw))
+    Gp = -jnp.concatenate([QQf, QQw], -1)
+    Gv = -jnp.concatenate([QUf, QUw], -1)
+    Gt = -jnp.concatenate([jnp.zeros_like(QUf), QUf], -1)
+    tau = t[en] - t[1:]
+    X = Pp[en] - Pp[1:] - tau[:, None] * V[1:]
+    Y = V[en] - V[1:]
+    Hp = Gp + tau[:, None, None] * Gv - ne._bmm(ne._hat(X), Gt)
+    Hv = Gv - ne._bmm(ne._hat(Y), Gt)
+    H = jnp.concatenate([Hp, Hv, Gt], axis=1)  # (M, 9, 6)
+    qs = jnp.repeat(jnp.stack([jnp.full_like(dt, n.accel_nd**2), jnp.full_like(dt, n.gyro_nd**2)], -1)
+                    / jnp.where(dt > 0.0, dt, 1.0)[:, None], 3, axis=-1)  # (M, 6)
+    tseg = t[:-1] - t[st]  # time since the segment start, before the slot
+    cb = jnp.repeat(jnp.exp(-jnp.stack([n.inv_tau_a * tseg, n.inv_tau_g * tseg], -1)), 3, axis=-1)
+    Hq = H * qs[:, None, :]
+    outer = jnp.sum(Hq[:, :, None, :] * H[:, None, :, :], axis=-1)  # (M, 9, 9)
+    # Earth-rate sums (epoch chart; the segment's velocity increment a_k = V_k - V_s)
+    ak = V[:-1] - V[st]
+    tm = tseg + 0.5 * dt
+    vmid = ak + 0.5 * Qu
+    w = tm[:, None] * Qu + 2.0 * vmid * dt[:, None]
+    pw = w * (t[en] - t[1:])[:, None] + tm[:, None] * Qq + vmid * (dt * dt)[:, None]
+    a2 = tseg * tseg * dt + tm * dt * dt
+    per_slot = jnp.concatenate([outer.reshape(M, 81), (H * cb[:, None, :]).reshape(M, 54), w, pw, a2[:, None]], 1)
+    sums = onehot @ per_slot  # (S + 1, 142)
+    Qs, Qe = Qall[start], Qall[end]
+    QsT = jnp.swapaxes(Qs, -1, -2)
+    SigE = sums[:, :81].reshape(S + 1, 3, 3, 3, 3)
+    Sig = jnp.einsum("sia,sAiBj,sjb->sAaBb", Qs, SigE, Qs).reshape(S + 1, 9, 9)
+    Jb = jnp.einsum("sia,sAic->sAac", Qs, sums[:, 81:135].reshape(S + 1, 3, 3, 6)).reshape(S + 1, 9, 6)
+    T = t[end] - t[start]
+    dR = jnp.where((T > 0.0)[:, None, None], ne._bmm(QsT, Qe), eye)
+    dV = _kins.mv(QsT, V[end] - V[start])
+    dP = _kins.mv(QsT, Pp[end] - Pp[start] - T[:, None] * V[start])
+    segs = dict(dR=dR, dV=dV, dP=dP, T=T, Jb=Jb, Sig=0.5 * (Sig + jnp.swapaxes(Sig, -1, -2)),
+                Vw=_kins.mv(QsT, sums[:, 135:138]), Pw=_kins.mv(QsT, sums[:, 138:141]), a2=sums[:, 141])
+    x0s = jax.tree_util.tree_map(lambda a: a[start], xs)
+    packed = jax.vmap(lambda x0, s: PreintPending.make(x0=x0, **s).data)(x0s, segs)
+    first = _compose_pending(fs.pending, jax.tree_util.tree_map(lambda a: a[0], segs), p_ins)
+    return packed.at[0].set(first.data)
+
+
+def make_epoch_stage(w_state) -> "EpochStage":
+    """The preintegrated UKF-M's :class:`jaxslam.filters.nav.EpochStage`: the epoch's segments
+    (:func:`epoch_segments`), then :func:`flush_points` for the flush rows in order."""
+    from jaxslam.filters.nav import EpochStage
+
+    def covariance(fs, ep, xs, p_ins, S):
+        packed = epoch_segments(fs, ep, xs, p_ins, S)
+
+        def row(P, rd):  # a scan over the rows, not S unrolled copies (S is ~40 at a 5 ms interval)
+            r, data = rd
+            _, Pn = flush_points(PreintPending(data), P, p_ins, w_state)
+            P = jnp.where(r < ep["n_flush"], Pn, P)
+            return P, P
+
+        P, rows = jax.lax.scan(row, fs.P, (jnp.arange(S), packed[:S]))
+        hist = [fs.P] + [rows[r] for r in range(S)]
+        return hist, P, PreintPending(packed[ep["n_flush"]])
+
+    return EpochStage(covariance=covariance, empty_pending=jax.vmap(PreintPending.start))

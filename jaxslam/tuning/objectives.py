@@ -170,7 +170,7 @@ def run_mission(problem: Problem, m: MissionData, u: Float[Array, " n"]) -> nav.
     x0 = dataclasses.replace(m.fs0.x, ba=ba, bg=bg)
     fs0 = dataclasses.replace(m.fs0, x=x0, P=jnp.diag(s**2))
     if m.layout is not None:
-        return nav_epochs.run_epochs(params, fs0, m.layout, checkpoint=True, records=False)
+        return nav_epochs.run_epochs(params, fs0, m.layout, checkpoint=True, records=False, core=problem.core)
     return nav.run(problem.core, params, fs0, m.arrays, checkpoint=True)
 
 
