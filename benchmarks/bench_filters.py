@@ -253,8 +253,9 @@ def _fs0(pb: Problem, ftype: str, core=None):
 
 def _filter_cfg(pb: Problem, ftype: str) -> tuple[str, Config]:
     """(filter type for pipeline, config) of a benchmark row's filter name."""
-    if ftype == "ukfm_preint":
-        f = dataclasses.replace(pb.cfg.filter, ukfm_propagation="preintegrated")
+    if ftype in ("ukfm", "ukfm_preint"):  # explicit: the default ("auto") is preintegrated
+        prop = "preintegrated" if ftype == "ukfm_preint" else "steps"
+        f = dataclasses.replace(pb.cfg.filter, ukfm_propagation=prop)
         return "ukfm", dataclasses.replace(pb.cfg, filter=f)
     return ftype, pb.cfg
 
@@ -915,8 +916,9 @@ def profile_jaxslam(pb: Problem, ftype: str, ex: dict, bare_us_row: float, rf_s:
 
     # run_filter overhead (host side)
     _, prep_s = wall(pipeline.prepare, pb.log, pb.cfg)
+    ptype, fcfg = _filter_cfg(pb, ftype)
     with CompileCounter() as cc:
-        _, rf1 = wall(pipeline.run_filter, pb.log, pb.cfg, ftype, progress=False)
+        _, rf1 = wall(pipeline.run_filter, pb.log, fcfg, ptype, progress=False)
     add("run_filter minus bare scan", (rf_s - bare_us_row * n * 1e-6) / n * 1e6,
         f"prepare() {prep_s:.2f} s; this warm call compiled {cc.count} XLA programs "
         f"({cc.seconds:.2f} s) of {rf1:.2f} s")

@@ -118,14 +118,25 @@ class FilterConfig:
     # ESKF driver: "epochs" (one scan step per GNSS epoch, jaxslam.filters.nav_epochs; needs
     # covariance_interval_s > 0) or "slots" (one per IMU sample, jaxslam.filters.nav); same result
     eskf_engine: str = "epochs"
-    # UKF-M propagation: "steps" (sigma points through every IMU step) or "preintegrated" (the
+    # UKF-M propagation: "steps" (sigma points through every IMU step), "preintegrated" (the
     # mean at every step, the sigma points once per covariance_interval_s and before every
-    # update, through the IMU preintegration; jaxslam.filters.nav_ukfm.PreintPending)
-    ukfm_propagation: str = "steps"
+    # update, through the IMU preintegration; jaxslam.filters.nav_ukfm.PreintPending) or
+    # "auto": "preintegrated" when covariance_interval_s > 0 and ukf_mean is "ukfm" (the
+    # ESKF's convention: interval 0 = at every step), else "steps" (resolved_ukfm_propagation)
+    ukfm_propagation: str = "auto"
     # preintegrated UKF-M driver: "epochs" (one scan step per GNSS epoch, the epoch's
     # preintegration parallel in time; jaxslam.filters.nav_epochs) or "slots" (one per IMU
     # sample); same result
     ukfm_engine: str = "epochs"
+
+
+def resolved_ukfm_propagation(f: "FilterConfig") -> str:
+    """``f.ukfm_propagation`` with "auto" resolved: "preintegrated" when the covariance is
+    deferred (``covariance_interval_s > 0``) and the mean is the propagated centre
+    (``ukf_mean: ukfm``, which the preintegrated propagation needs), else "steps"."""
+    if f.ukfm_propagation != "auto":
+        return f.ukfm_propagation
+    return "preintegrated" if f.covariance_interval_s > 0.0 and f.ukf_mean == "ukfm" else "steps"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -310,9 +321,9 @@ def _validate(cfg: Config) -> Config:
         )
     if cfg.filter.ukf_mean not in ("ukfm", "iterative"):
         raise ConfigError(f"filter.ukf_mean: must be 'ukfm' or 'iterative', got {cfg.filter.ukf_mean!r}")
-    if cfg.filter.ukfm_propagation not in ("steps", "preintegrated"):
+    if cfg.filter.ukfm_propagation not in ("auto", "steps", "preintegrated"):
         raise ConfigError(
-            "filter.ukfm_propagation: must be 'steps' or 'preintegrated', "
+            "filter.ukfm_propagation: must be 'auto', 'steps' or 'preintegrated', "
             f"got {cfg.filter.ukfm_propagation!r}"
         )
     if cfg.gnss.mode not in ("positions", "position_heading"):

@@ -259,7 +259,9 @@ def make_core(filter_type: str, cfg: Config) -> nav.FilterCore:
     ``filter.covariance_interval_s`` (and before every update) through the IMU preintegration
     (`jaxslam.filters.nav_ukfm.PreintPending`); needs ``filter.ukf_mean = "ukfm"``
     (ConfigError otherwise)."""
-    prop = cfg.filter.ukfm_propagation
+    from jaxslam.config import resolved_ukfm_propagation
+
+    prop = resolved_ukfm_propagation(cfg.filter)
     if filter_type == "ukfm" and prop == "preintegrated" and cfg.filter.ukf_mean != "ukfm":
         from jaxslam.config import ConfigError
 

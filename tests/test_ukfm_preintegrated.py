@@ -24,6 +24,7 @@ import jaxslam  # noqa: F401
 from _mc import errors, nees, noisy_log, truth_run
 from jaxslam import pipeline
 from jaxslam.config import Config, ConfigError, FilterConfig, InitialConfig, config_from_dict
+from jaxslam.config import resolved_ukfm_propagation
 from jaxslam.filters import nav, nav_ukfm
 from jaxslam.filters.eskf import FilterState
 from jaxslam.kernels import _ins as _kins
@@ -178,11 +179,19 @@ def test_config_validation():
         config_from_dict({"filter": {"ukfm_propagation": "sometimes"}})
     cfg = config_from_dict({"filter": {"ukfm_propagation": "preintegrated"}})
     assert cfg.filter.ukfm_propagation == "preintegrated"
-    assert FilterConfig().ukfm_propagation == "steps"
+    assert FilterConfig().ukfm_propagation == "auto"
     with pytest.raises(ConfigError, match="ukf_mean"):
         pipeline.make_core("ukfm", _cfg("preintegrated", ukf_mean="iterative"))
-    # the default core is the per-step one
-    assert pipeline.make_core("ukfm", Config()).flush is nav._identity
+    # "auto" (the default): preintegrated when the covariance is deferred and the mean is the
+    # propagated centre, else per step (interval 0, or the iterative mean, which the
+    # preintegrated propagation does not support: no ConfigError for it under "auto")
+    for kw, prop in [({}, "preintegrated"), ({"interval": 0.0}, "steps"), ({"ukf_mean": "iterative"}, "steps")]:
+        c = _cfg("auto", **kw)
+        assert resolved_ukfm_propagation(c.filter) == prop
+        core = pipeline.make_core("ukfm", c)
+        assert (core.flush is not nav._identity) == (prop == "preintegrated"), kw
+        assert (core.epochs is not None) == (prop == "preintegrated"), kw
+    assert pipeline.make_core("ukfm", _cfg("steps")).flush is nav._identity
 
 
 def _increments(f, om, dt):
