@@ -323,7 +323,9 @@ def uses_epoch_engine(cfg: Config, core: nav.FilterCore) -> bool:
     deferred-covariance ESKF, the preintegrated UKF-M) whose engine key
     (``filter.eskf_engine`` / ``filter.ukfm_engine``) is "epochs"."""
     engine = cfg.filter.eskf_engine if core.name == "eskf" else cfg.filter.ukfm_engine
-    return core.epochs is not None and engine == "epochs"
+    # the layout needs a flush interval: a preintegrated UKF-M with covariance_interval_s = 0
+    # (a flush at every sample) runs by the per-sample scan
+    return core.epochs is not None and engine == "epochs" and cfg.filter.covariance_interval_s > 0.0
 
 
 def _epoch_runner(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams, tl: Timeline, C: int):

@@ -192,6 +192,12 @@ def test_config_validation():
         assert (core.flush is not nav._identity) == (prop == "preintegrated"), kw
         assert (core.epochs is not None) == (prop == "preintegrated"), kw
     assert pipeline.make_core("ukfm", _cfg("steps")).flush is nav._identity
+    # explicit preintegrated with interval 0 (a flush every sample): the per-sample scan, not
+    # the epoch engine (whose layout needs an interval)
+    c0 = _cfg("preintegrated", interval=0.0)
+    assert not pipeline.uses_epoch_engine(c0, pipeline.make_core("ukfm", c0))
+    c1 = _cfg("preintegrated")
+    assert pipeline.uses_epoch_engine(c1, pipeline.make_core("ukfm", c1))
 
 
 def _increments(f, om, dt):
