@@ -70,8 +70,8 @@ class EpochStage(eqx.Module):
     ``covariance(fs, ep, xs, ins_params, S) -> (hist, P, pending)``: ``fs`` the state at the
     epoch start, ``ep`` the epoch's slots (``dt`` (M,), ``gyro``, ``accel`` (M, 3), ``seg``
     (M,) flush segment of each slot, ``n_flush``), ``xs`` the M + 1 nominal states (leading
-    axis); returns ``P`` at the epoch start and after each of the ``S`` flush rows (a list of
-    S + 1, rows ``>= n_flush`` repeat the last), ``P`` after the epoch's flushes and the pending
+    axis); returns ``P`` at the epoch start and after each of the ``S`` flush rows ((S + 1, 15, 15),
+    rows ``>= n_flush`` repeat the last), ``P`` after the epoch's flushes and the pending
     record carried out (the segment after the last flush). ``empty_pending(x)``: the pending
     record right after a flush at the states ``x`` (leading axis B)."""
 

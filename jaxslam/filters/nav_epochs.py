@@ -535,7 +535,7 @@ def _eskf_covariance(fs: FilterState, ep: dict, xs: ins.NavState, p_ins: ins.Ins
         hist.append(P)
     out_row = sums[ep["n_flush"]]
     pend_out = PendingCov(SR=out_row[:9].reshape(3, 3), SRf=out_row[9:12], T=out_row[12])
-    return hist, P, pend_out
+    return jnp.stack(hist), P, pend_out
 
 
 def _eskf_empty_pending(x: ins.NavState) -> PendingCov:
@@ -648,7 +648,7 @@ def run_epochs(
         xflat = jnp.concatenate([xs.R.reshape(-1, 9), xs.v, xs.p, xs.ba, xs.bg], axis=1)
         post_flat = jnp.concatenate([fs_post.x.R.reshape(9), fs_post.x.v, fs_post.x.p, fs_post.x.ba,
                                      fs_post.x.bg, fs_post.P.reshape(-1)])
-        pre = jnp.concatenate([xflat[ep["rec_x"]], jnp.stack(hist).reshape(S + 1, -1)[ep["rec_p"]]], axis=1)
+        pre = jnp.concatenate([xflat[ep["rec_x"]], hist.reshape(S + 1, -1)[ep["rec_p"]]], axis=1)
         rec = jnp.where(ep["rec_post"][:, None], post_flat[None], pre)
         return fs_post, jnp.concatenate([rec.reshape(-1), nav._pack_diag(diags)])
 

@@ -42,7 +42,7 @@ from jaxslam.filters.eskf import FilterState, UpdateResult
 from jaxtyping import Array
 from jaxslam.filters.gaussian import safe_cholesky, symmetrize
 from jaxslam.kernels._sigma import fused_propagate, sigma_offsets, spread_covariance
-from jaxslam.filters.nav import FilterCore
+from jaxslam.filters.nav import EpochStage, FilterCore
 from jaxslam.kernels import _ins as _kins
 from jaxslam.lie import _numerics as nm
 from jaxslam.lie import so3
@@ -325,6 +325,19 @@ def step_jacobians(f, om, dt):
     return u, q, E, G1 * dt, D1 * (dt * dt), G2 * (dt * dt), D2 * (dt * dt * dt)
 
 
+def _error_transition(T, dp, dv) -> Array:
+    """(9, 9) transition of the increment error ``[e_P, e_V, e_theta]`` over an interval of
+    ``T`` seconds whose position / velocity increments, in the chart of the error, are ``dp``,
+    ``dv``: ``[[I, T I, -[dp]x], [0, I, -[dv]x], [0, 0, I]]`` (one step in :func:`preint_step`,
+    a whole preintegration in :func:`_compose_pending`)."""
+    I3 = jnp.eye(3, dtype=dp.dtype)
+    Z = jnp.zeros((3, 3), dp.dtype)
+    return jnp.concatenate(
+        [jnp.concatenate([I3, T * I3, -so3.hat(dp)], 1), jnp.concatenate([Z, I3, -so3.hat(dv)], 1),
+         jnp.concatenate([Z, Z, I3], 1)], 0,
+    )
+
+
 def preint_step(pend: PreintPending, x: ins.NavState, gyro, accel, dt, params: ins.InsParams) -> PreintPending:
     """One IMU sample into the preintegration (``x``: the mean at the start of the step, whose
     biases correct the sample). Pure; ``dt = 0`` is an exact no-op.
@@ -346,13 +359,9 @@ def preint_step(pend: PreintPending, x: ins.NavState, gyro, accel, dt, params: i
     RX = dR @ jnp.concatenate([Qf, Qw, Uf, Uw, E, q[:, None], u[:, None]], axis=1)  # (3, 17)
     RG, dR_new, Rq, Ru = RX[:, :12], RX[:, 12:15], RX[:, 15], RX[:, 16]
     Z = jnp.zeros((3, 3), f.dtype)
-    I3 = jnp.eye(3, dtype=f.dtype)
     # input of the sample error [d_f, d_w] = -[n_a + d_ba, n_g + d_bg] (theta row: dR U_f)
     G = -jnp.concatenate([RG[:, 0:6], RG[:, 6:12], jnp.concatenate([Z, RG[:, 6:9]], 1)], 0)  # (9, 6)
-    A = jnp.concatenate(
-        [jnp.concatenate([I3, dt * I3, -so3.hat(Rq)], 1), jnp.concatenate([Z, I3, -so3.hat(Ru)], 1),
-         jnp.concatenate([Z, Z, I3], 1)], 0,
-    )  # (9, 9)
+    A = _error_transition(dt, Rq, Ru)  # (9, 9)
     # dt = 0 (padding slot): G = 0 and the step is an exact no-op
     qs = jnp.repeat(jnp.stack([n.accel_nd**2, n.gyro_nd**2]) / jnp.where(dt > 0.0, dt, 1.0), 3)
     # bias error of the step: the one at x0 decayed over the time since the interval start
@@ -482,13 +491,7 @@ def _compose_pending(a: PreintPending, b: dict, p_ins: ins.InsParams) -> PreintP
     Ra, Ta = a.dR, a.T
     Tb = b["T"]
     RdV, RdP = Ra @ b["dV"], Ra @ b["dP"]
-    I3 = jnp.eye(3, dtype=Ra.dtype)
-    Z = jnp.zeros((3, 3), Ra.dtype)
-    Phi = jnp.concatenate([
-        jnp.concatenate([I3, Tb * I3, -so3.hat(RdP)], 1),
-        jnp.concatenate([Z, I3, -so3.hat(RdV)], 1),
-        jnp.concatenate([Z, Z, I3], 1),
-    ], 0)
+    Phi = _error_transition(Tb, RdP, RdV)
     D = jax.scipy.linalg.block_diag(Ra, Ra, Ra)
     cb = jnp.repeat(jnp.exp(-jnp.stack([n.inv_tau_a, n.inv_tau_g]) * Ta), 3)
     return PreintPending.make(
@@ -590,11 +593,9 @@ def epoch_segments(fs: FilterState, ep: dict, xs: ins.NavState, p_ins: ins.InsPa
     return packed.at[0].set(first.data)
 
 
-def make_epoch_stage(w_state) -> "EpochStage":
+def make_epoch_stage(w_state) -> EpochStage:
     """The preintegrated UKF-M's :class:`jaxslam.filters.nav.EpochStage`: the epoch's segments
     (:func:`epoch_segments`), then :func:`flush_points` for the flush rows in order."""
-    from jaxslam.filters.nav import EpochStage
-
     def covariance(fs, ep, xs, p_ins, S):
         packed = epoch_segments(fs, ep, xs, p_ins, S)
 
@@ -605,7 +606,6 @@ def make_epoch_stage(w_state) -> "EpochStage":
             return P, P
 
         P, rows = jax.lax.scan(row, fs.P, (jnp.arange(S), packed[:S]))
-        hist = [fs.P] + [rows[r] for r in range(S)]
-        return hist, P, PreintPending(packed[ep["n_flush"]])
+        return jnp.concatenate([fs.P[None], rows]), P, PreintPending(packed[ep["n_flush"]])
 
     return EpochStage(covariance=covariance, empty_pending=jax.vmap(PreintPending.start))
