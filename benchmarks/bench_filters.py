@@ -41,8 +41,10 @@ what it would take on an idle machine. Ratios are printed for both.
   ``nav.run`` row (checked: largest difference of the block states and covariances printed) with
   one scan step per GNSS epoch (parallel-in-time strapdown, batched covariance flushes) instead
   of one per IMU sample; its host-side layout (``build_epoch_layout``) is timed separately and
-  not included, like ``prepare()`` is not in the bare row. Printed next to ``nav.run`` with the
-  ratio of the two (same run).
+  not included, like ``prepare()`` is not in the bare row. Its diagnostics are per epoch
+  (``slot_diag=False``, what ``run_filter`` reads: the update of each epoch with its slot
+  index) instead of ``nav.run``'s dense (B, K) slot arrays, ~0.2 GB per hour that are empty
+  but for one slot in ~40. Printed next to ``nav.run`` with the ratio of the two (same run).
 * ``ukfm_preint`` rows: the same two paths for the UKF-M with
   ``filter.ukfm_propagation = "preintegrated"`` (mean at every IMU step, sigma points once per
   ``covariance_interval_s`` = 50 ms and before every update, through the IMU preintegration;
@@ -302,16 +304,26 @@ def setup_jaxslam(pb: Problem, ftype: str, data_label: str, rounds: int) -> tupl
     return cs, ex
 
 
-_run_epochs = jax.jit(nav_epochs.run_epochs, static_argnames="core")
+# per-epoch diagnostics (``slot_diag=False``), as ``pipeline.run_filter`` runs it: the dense (B, K)
+# slot arrays of ``nav.run``'s contract would add ~0.2 GB of mostly-empty output per hour
+_run_epochs = jax.jit(nav_epochs.run_epochs, static_argnames=("core", "slot_diag"))
 
 
-def _max_rel_diff(a, b) -> float:
+def _max_rel_diff(a, b, diag_slot=None) -> float:
     """Largest difference relative to the field's largest magnitude, over the block states,
-    covariances and per-slot innovations of two ``RunOutput``."""
+    covariances and per-slot innovations of two ``RunOutput``; ``diag_slot``: ``a``'s
+    diagnostics are per epoch (``run_epochs(slot_diag=False)``), at these flat slots of ``b``'s."""
     pairs = [(a.states.x.R, b.states.x.R), (a.states.x.v, b.states.x.v), (a.states.x.p, b.states.x.p),
              (a.states.x.ba, b.states.x.ba), (a.states.x.bg, b.states.x.bg), (a.states.P, b.states.P)]
-    pairs += [(da.innovation, db.innovation) for da, db in zip(a.diag, b.diag)]
-    pairs += [(da.nis, db.nis) for da, db in zip(a.diag, b.diag)]
+
+    def slots(da, db, name):
+        x, y = np.asarray(getattr(da, name)), np.asarray(getattr(db, name))
+        if diag_slot is None:
+            return x, y
+        real = np.asarray(da.attempted)
+        return x[real], y.reshape((-1,) + x.shape[1:])[np.asarray(diag_slot)[real]]
+
+    pairs += [slots(da, db, n) for da, db in zip(a.diag, b.diag) for n in ("innovation", "nis")]
     out = 0.0
     for x, y in pairs:
         x, y = np.asarray(x), np.asarray(y)
@@ -328,8 +340,8 @@ def setup_epochs(pb: Problem, ftype: str, core, fs0, ref_out, data_label: str, r
     lay, layout_s = wall(nav_epochs.build_epoch_layout, arrays_np, pb.cfg.filter.covariance_interval_s,
                          pb.params.mode)
     lay = jax.device_put(lay)
-    fn = functools.partial(_run_epochs, core=core)
-    _, lower_s, compile_s = aot_compile(_run_epochs, pb.params, fs0, lay, core=core)
+    fn = functools.partial(_run_epochs, core=core, slot_diag=False)
+    _, lower_s, compile_s = aot_compile(_run_epochs, pb.params, fs0, lay, core=core, slot_diag=False)
     out, _ = wall(fn, pb.params, fs0, lay)
     n = pb.n_imu
     E, M = lay.dt.shape
@@ -337,7 +349,7 @@ def setup_epochs(pb: Problem, ftype: str, core, fs0, ref_out, data_label: str, r
         bench=BENCH, name=f"jaxslam.{ftype}.nav_epochs", filter=ftype, path="nav_epochs (bare scan)",
         data=data_label, compile_s=lower_s + compile_s, trace_lower_s=lower_s, xla_compile_s=compile_s,
         imu_steps=n, fix_epochs=pb.n_fix_epochs, epochs=E, epoch_len=M, layout_host_s=layout_s,
-        max_rel_diff_vs_nav_run=_max_rel_diff(out, ref_out), pos_rmse_m=rmse,
+        max_rel_diff_vs_nav_run=_max_rel_diff(out, ref_out, lay.diag_slot), pos_rmse_m=rmse,
         finite=bool(np.all(np.isfinite(np.asarray(out.final.P)))),
     )
     print(f"# {ftype} nav_epochs: {E} epochs x {M} slots, layout {layout_s:.2f} s (host), largest "
@@ -904,7 +916,7 @@ def profile_jaxslam(pb: Problem, ftype: str, ex: dict, bare_us_row: float, rf_s:
         sub_np = {kk: v[:nb] for kk, v in tl.arrays().items()}
         lay = nav_epochs.build_epoch_layout(sub_np, pb.cfg.filter.covariance_interval_s, params.mode)
         fn = ex["epochs"]["fn"]
-        aot_compile(_run_epochs, params, fs0, lay, core=ex["epochs"]["core"])
+        aot_compile(_run_epochs, params, fs0, lay, core=ex["epochs"]["core"], slot_diag=False)
         wall(fn, params, fs0, lay)
         best_e = min(wall_cpu(fn, params, fs0, lay)[2] for _ in range(k + 2))
         tr = _trace_thunks(fn, (params, fs0, lay), n_sub)

@@ -314,7 +314,9 @@ def _run_chunk(core, params, fs0, arrays):
 def _run_epochs_chunk(core, params, fs0, layout):
     from jaxslam.filters import nav_epochs
 
-    return nav_epochs.run_epochs(params, fs0, layout, core=core)
+    # per-epoch diagnostics (the one update slot of each epoch, ``layout.diag_slot``): the
+    # dense (B, K) slot arrays would be ~0.2 GB per hour for the attempted updates read here
+    return nav_epochs.run_epochs(params, fs0, layout, core=core, slot_diag=False)
 
 
 def uses_epoch_engine(cfg: Config, core: nav.FilterCore) -> bool:
@@ -351,8 +353,9 @@ def _epoch_runner(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams
     shape["n_epochs"] = -(-shape["n_epochs"] // EPOCH_MULTIPLE) * EPOCH_MULTIPLE
 
     def run(fs, chunk):
+        """-> (RunOutput with per-epoch ``diag``, flat slot ``b * K + k`` of each epoch's update)."""
         lay = nav_epochs.build_epoch_layout(_pad_blocks(chunk, C), **kw, **shape)
-        return _run_epochs_chunk(core, params, fs, lay)
+        return _run_epochs_chunk(core, params, fs, lay), np.asarray(lay.diag_slot)
 
     return run
 
@@ -413,14 +416,16 @@ def run_filter(
     for s in range(0, n_blocks, C):
         chunk = tl.arrays(s, s + C)  # dense for this chunk only
         m = chunk["dt"].shape[0]
+        stamps = tl.slot_stamp_ns[s : s + m]
         if run_epochs is not None:
-            out = run_epochs(fs, chunk)
+            out, slot = run_epochs(fs, chunk)
+            diags.append([_attempted_epoch_updates(d, slot, stamps) for d in out.diag])
         else:
             out = _run_chunk(core, params, fs, _pad_blocks(chunk, C))
+            diags.append([_attempted_updates(d, m, stamps) for d in out.diag])
         fs = jax.tree_util.tree_map(lambda a: a[m - 1], out.states)
         xs.append(jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out.states.x))
         Ps.append(np.asarray(out.states.P[:m]))
-        diags.append([_attempted_updates(d, m, tl.slot_stamp_ns[s : s + m]) for d in out.diag])
         del out
         if bar is not None:
             bar.update(m)
@@ -441,6 +446,18 @@ def _attempted_updates(d, m: int, slot_stamp_ns: np.ndarray) -> dict:
     out = {"stamp_ns": slot_stamp_ns[mask]}
     for k in ("innovation", "S", "nis", "accepted", "loglik"):
         out[k] = np.asarray(getattr(d, k)[:m])[mask]
+    return out
+
+
+def _attempted_epoch_updates(d, slot: np.ndarray, slot_stamp_ns: np.ndarray) -> dict:
+    """:func:`_attempted_updates` of the epoch engine's per-epoch diagnostics ``d`` (leading
+    axis E, ``run_epochs(slot_diag=False)``); ``slot`` (E,) the flat slot ``b * K + k`` of each
+    epoch's update (``layout.diag_slot``). Epochs are in time order, so the result is in slot
+    order as the dense path's."""
+    mask = np.asarray(d.attempted)
+    out = {"stamp_ns": slot_stamp_ns.reshape(-1)[slot[mask]]}
+    for k in ("innovation", "S", "nis", "accepted", "loglik"):
+        out[k] = np.asarray(getattr(d, k))[mask]
     return out
 
 

@@ -229,3 +229,97 @@ def test_eskf_reset_jacobian_closed_form_equals_autodiff(scale):
     fd = np.stack([(np.asarray(f(dx + h * e)) - np.asarray(f(dx - h * e))) / (2 * h) for e in np.eye(15)], 1)
     np.testing.assert_allclose(G, fd, rtol=0, atol=1e-7)
     assert np.abs(G - np.eye(15)).max() >= (0.3 * scale if scale < 1 else 0.1)  # not the identity
+
+
+def _textbook_update(fs, h, y, R):
+    """Reference ESKF update (dense matrices, LAPACK Cholesky): ``K = P H^T S^-1``, the Joseph
+    form ``(I - K H) P (I - K H)^T + K R K^T``, the reset ``G P G^T`` with the full
+    ``eskf.reset_jacobian``."""
+    from jaxslam.filters import eskf
+
+    x, P = fs.x, np.asarray(fs.P)
+    H = np.asarray(jax.jacfwd(lambda d: h(ins.retract(x, d)))(jnp.zeros(15)))
+    R = np.asarray(R)
+    nu = np.asarray(y - h(x))
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    IKH = np.eye(15) - K @ H
+    dx = K @ nu
+    G = np.asarray(eskf.reset_jacobian(jnp.asarray(dx)))
+    P_plus = G @ (IKH @ P @ IKH.T + K @ R @ K.T) @ G.T
+    nis = float(nu @ np.linalg.solve(S, nu))
+    ll = -0.5 * (nis + np.linalg.slogdet(S)[1] + nu.size * np.log(2 * np.pi))
+    return ins.retract(x, jnp.asarray(dx)), P_plus, S, nis, ll
+
+
+@pytest.mark.parametrize("dim", [1, 3, 6])
+def test_eskf_update_equals_textbook_joseph_form(dim):
+    """``eskf.update`` (the Joseph form expanded into rank-d products, the reset on the attitude
+    rows and columns only, a closed-form Cholesky of S for d <= 3 and LAPACK's for larger d)
+    equals the dense textbook update to 1e-12 of the scale of P, state, NIS and
+    log-likelihood, on a random 15-state P and a nonlinear measurement (antenna positions
+    through lever arms, or a heading)."""
+    from jaxslam.filters import eskf
+    from jaxslam.models import gnss as gnss_model
+
+    rng = np.random.default_rng(dim)
+    x = _state(rng)
+    Araw = rng.normal(size=(15, 15)) * np.r_[np.full(3, 2.0), np.full(3, 0.3), np.full(3, 0.05), np.full(6, 0.01)]
+    P0 = jnp.asarray(Araw @ Araw.T + 1e-6 * np.eye(15))
+    levers = jnp.asarray(rng.normal(size=(2, 3)))
+    if dim == 1:
+        def h(s):
+            return gnss_model.baseline_heading(s, levers[1] - levers[0])[None]
+    else:
+        def h(s):
+            return jnp.concatenate([gnss_model.antenna_position(s, levers[a], jnp.array([0.01, -0.02, 0.1]), 0.02)
+                                    for a in range(dim // 3)])
+    y = h(x) + jnp.asarray(rng.normal(size=dim)) * 0.5
+    Rm = jnp.asarray(np.diag(rng.uniform(0.1, 1.0, size=dim)))
+    fs = eskf.FilterState(x=x, P=P0)
+    out, d = eskf.update(fs, h, y, Rm)
+    x_ref, P_ref, S_ref, nis_ref, ll_ref = _textbook_update(fs, h, y, Rm)
+    sc = float(np.abs(P_ref).max())
+    np.testing.assert_allclose(np.asarray(out.P), P_ref, rtol=0, atol=1e-12 * sc)
+    np.testing.assert_array_equal(np.asarray(out.P), np.asarray(out.P).T)
+    np.testing.assert_allclose(np.asarray(d.S), S_ref, rtol=1e-12, atol=0)
+    for name in ("R", "v", "p", "ba", "bg"):
+        np.testing.assert_allclose(np.asarray(getattr(out.x, name)), np.asarray(getattr(x_ref, name)), rtol=0, atol=1e-12)
+    assert abs(float(d.nis) - nis_ref) <= 1e-12 * nis_ref and abs(float(d.loglik) - ll_ref) <= 1e-11 * abs(ll_ref)
+    assert bool(d.accepted) and float(np.abs(np.asarray(out.P) - np.asarray(P0)).max()) > 1e-3 * sc  # it updated
+
+
+def test_eskf_small_cholesky_and_semidefinite_innovation():
+    """The closed-form Cholesky of the update (``d <= 3``) equals LAPACK's to 1e-14 on random
+    SPD matrices and reports failure (a pivot not positive) as ``jnp.linalg.cholesky`` does;
+    an update whose S is singular (exact measurement R = 0 of a direction P does not know)
+    takes the repaired factorisation: finite state, P, NIS and gradient."""
+    from jaxslam.filters import eskf
+
+    rng = np.random.default_rng(11)
+    for d in (1, 2, 3):
+        for _ in range(5):
+            a = rng.normal(size=(d, d))
+            M = jnp.asarray(a @ a.T + 0.1 * np.eye(d))
+            L, ok = eskf._chol_small(M)
+            assert bool(ok)
+            np.testing.assert_allclose(np.asarray(L), np.linalg.cholesky(np.asarray(M)), rtol=0, atol=1e-14 * float(M.max()))
+    bad = jnp.asarray(np.diag([1.0, -1e-3, 2.0]))
+    assert not bool(eskf._chol_small(bad)[1]) and not bool(eskf._chol_small(jnp.diag(jnp.array([1.0, 0.0, 1.0])))[1])
+    assert not bool(eskf._chol_small(jnp.full((3, 3), jnp.nan))[1])
+    x = _state(rng)
+    P0 = jnp.diag(jnp.r_[jnp.zeros(3), jnp.ones(12)])  # position known exactly
+    fs = eskf.FilterState(x=x, P=P0)
+
+    def h(s):
+        return s.p
+
+    def loss(y):
+        out, d = eskf.update(fs, h, y, jnp.zeros((3, 3)))
+        return jnp.sum(out.P) + d.nis + jnp.sum(out.x.p)
+
+    y = x.p + 1e-3
+    out, d = eskf.update(fs, h, y, jnp.zeros((3, 3)))
+    assert np.all(np.isfinite(np.asarray(out.P))) and np.isfinite(float(d.nis)) and float(d.nis) > 1e6
+    g = jax.grad(loss)(y)
+    assert np.all(np.isfinite(np.asarray(g)))

@@ -130,13 +130,22 @@ def _run_both(log, cfg, pad_blocks=0, epoch_len=None, yaw=False, filter_type="es
 
 
 def _assert_diagnostics_only_run(params, fs0, lay, full: nav.RunOutput, core=None):
-    _close = functools.partial(_close_tol, tol=TOL[core.name if core is not None else "eskf"])
     """``run_epochs(records=False)`` (what the tuning objectives run): per epoch the diagnostics
     of the full run's update slot (zeros and ``attempted`` False for epochs without one), the
-    same total log-likelihood and final state, no block states."""
-    lean = jax.jit(nav_epochs.run_epochs, static_argnames=("records", "core"))(
-        params, fs0, lay, records=False, core=core)
+    same total log-likelihood and final state, no block states. ``run_epochs(slot_diag=False)``
+    (what ``run_filter`` runs): the same per-epoch diagnostics and the full run's block states."""
+    _close = functools.partial(_close_tol, tol=TOL[core.name if core is not None else "eskf"])
+    run = jax.jit(nav_epochs.run_epochs, static_argnames=("records", "core", "slot_diag"))
+    lean = run(params, fs0, lay, records=False, core=core)
     assert lean.states is None
+    per_epoch = run(params, fs0, lay, core=core, slot_diag=False)
+    for name in ("R", "v", "p", "ba", "bg"):
+        _close(getattr(per_epoch.states.x, name), getattr(full.states.x, name), f"per-epoch states.x.{name}")
+    _close(per_epoch.states.P, full.states.P, "per-epoch states.P")
+    _close(per_epoch.loglik, full.loglik, "per-epoch loglik")  # summed in another order
+    for dl, dp in zip(lean.diag, per_epoch.diag):
+        for name in ("innovation", "S", "nis", "loglik", "accepted", "attempted"):
+            _close(getattr(dp, name), getattr(dl, name), f"per-epoch diag.{name}")
     slot = np.asarray(lay.diag_slot)
     real = slot < lay.B * lay.K
     assert real.sum() > 10 and (~real).any()  # both kinds of epochs occur
@@ -304,6 +313,7 @@ def test_run_filter_engines_agree(filter_type):
     for name in ("p_ned", "v_ned", "q_ned_frd", "accel_bias", "gyro_bias", "P"):
         _close(getattr(a, name), getattr(b, name), name)
     for s in b.sensors:
+        np.testing.assert_array_equal(a.sensors[s].stamp_ns, b.sensors[s].stamp_ns)
         for name in ("innovation", "nis", "accepted"):
             _close(getattr(a.sensors[s], name), getattr(b.sensors[s], name), f"{s}.{name}")
     assert abs(a.loglik - b.loglik) <= tol * abs(b.loglik)

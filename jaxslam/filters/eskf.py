@@ -16,6 +16,7 @@ Pure functions on a :class:`FilterState` (nominal state + 15x15 error covariance
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import equinox as eqx
@@ -200,9 +201,75 @@ def reset_jacobian(dx: Float[Array, "15"]) -> Float[Array, "15 15"]:
     left perturbation; the other components are additive). Closed form of the forward-mode
     Jacobian of :func:`jaxslam.models.ins.local` after :func:`~jaxslam.models.ins.retract`
     (tests: equal to it to 1e-13), which costs 15 tangent copies of an SO(3) exp and log per
-    update."""
+    update. :func:`update` applies it to the attitude rows and columns of ``P`` only."""
     G = jnp.eye(ins.ERROR_DIM, dtype=dx.dtype)
     return G.at[6:9, 6:9].set(so3.jac_left(dx[6:9]))
+
+
+def _chol_small(M: Float[Array, "d d"]) -> tuple[Float[Array, "d d"], Bool[Array, ""]]:
+    """Lower Cholesky factor of a symmetric ``d x d`` matrix, ``d <= 3``, in closed form (the
+    unblocked ``potf2`` recurrence, elementwise ops only: XLA fuses it with its neighbours
+    instead of a LAPACK call per update), and whether ``M`` factored (every pivot ``> 0``, as
+    ``jnp.linalg.cholesky``). A pivot that is not positive is replaced by 1, so the factor is
+    finite (garbage) when ``ok`` is False and its derivative is never ``0 * NaN``."""
+    d = M.shape[0]
+    L = [[None] * d for _ in range(d)]
+    ok = jnp.asarray(True)
+    for j in range(d):
+        piv = M[j, j]
+        for k in range(j):
+            piv = piv - L[j][k] * L[j][k]
+        good = piv > 0.0
+        ok = jnp.logical_and(ok, good)
+        L[j][j] = jnp.sqrt(jnp.where(good, piv, 1.0))
+        for i in range(j + 1, d):
+            a = M[i, j]
+            for k in range(j):
+                a = a - L[i][k] * L[j][k]
+            L[i][j] = a / L[j][j]
+    z = jnp.zeros((), M.dtype)
+    rows = [jnp.stack([L[i][j] if j <= i else z for j in range(d)]) for i in range(d)]
+    return jnp.stack(rows), jnp.logical_and(ok, jnp.all(jnp.isfinite(M)))
+
+
+def _fwd_small(L: Float[Array, "d d"], b: Float[Array, "d ..."]) -> Float[Array, "d ..."]:
+    """``L^-1 b`` by forward substitution (elementwise, ``d <= 3``)."""
+    z = []
+    for i in range(L.shape[0]):
+        r = b[i]
+        for k in range(i):
+            r = r - L[i, k] * z[k]
+        z.append(r / L[i, i])
+    return jnp.stack(z)
+
+
+def _bwd_small(L: Float[Array, "d d"], b: Float[Array, "d ..."]) -> Float[Array, "d ..."]:
+    """``L^-T b`` by back substitution (elementwise, ``d <= 3``)."""
+    d = L.shape[0]
+    z = [None] * d
+    for i in reversed(range(d)):
+        r = b[i]
+        for k in range(i + 1, d):
+            r = r - L[k, i] * z[k]
+        z[i] = r / L[i, i]
+    return jnp.stack(z)
+
+
+def _factor_small(S: Float[Array, "d d"]) -> Float[Array, "d d"]:
+    """``safe_cholesky(S)`` for ``d <= 3``: the closed form, and the repaired factorisation
+    (eigenvalue floor, ``gaussian.safe_cholesky``) under a ``cond`` only when it fails."""
+    L, ok = _chol_small(S)
+    return jax.lax.cond(ok, lambda S: L, safe_cholesky, S)
+
+
+def _outer_sum(a: Float[Array, "n d"], b: Float[Array, "d m"]) -> Float[Array, "n m"]:
+    """``a @ b`` for a small inner dimension ``d`` (the rank-``d`` terms of the update) as ``d``
+    broadcast products: elementwise, so it fuses with the surrounding ops instead of a library
+    call per product (the products over the 15 error states stay dots: faster here)."""
+    out = a[:, 0:1] * b[0:1, :]
+    for k in range(1, a.shape[1]):
+        out = out + a[:, k : k + 1] * b[k : k + 1, :]
+    return out
 
 
 def update(
@@ -222,22 +289,41 @@ def update(
     gate: chi-square threshold on the NIS (inf = no gating): updates above it are not applied and
     reported with ``accepted = False``; residual(y, yhat): innovation (default ``y - yhat``, use
     an angle wrap for headings).
+
+    Covariance: the Joseph form ``(I - K H) P (I - K H)^T + K R K^T``, evaluated as
+    ``A - (A H^T - K R) K^T`` with ``A = P - K (H P)`` (the same expression expanded: every
+    product has the measurement dimension ``d`` on one side), then the reset ``G P G^T`` on the
+    attitude rows and columns only. For ``d <= 3`` (antenna positions, headings) the Cholesky
+    factor of ``S`` and its solves are closed-form elementwise code.
     """
     x, P = fs.x, fs.P
     zero = jnp.zeros(ins.ERROR_DIM, dtype=P.dtype)
     yhat, H = h(x), jax.jacfwd(lambda d: h(ins.retract(x, d)))(zero)
     nu = (y - yhat) if residual is None else residual(y, yhat)
-    S = symmetrize(H @ P @ H.T + R)
-    L_S = safe_cholesky(S)
-    K = cho_solve(L_S, H @ P).T
-    nis, ll = nis_and_loglik(nu, S, L_S)
+    dm = nu.shape[0]
+    HP = H @ P
+    S = symmetrize(HP @ H.T + R)
+    if dm <= 3:
+        L_S = _factor_small(S)
+        KT = _bwd_small(L_S, _fwd_small(L_S, HP))  # S^-1 H P = K^T (d, 15)
+        z = _fwd_small(L_S, nu)
+        nis = jnp.sum(z * z)
+        logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L_S)))
+        ll = -0.5 * (nis + logdet + dm * math.log(2.0 * math.pi))
+    else:
+        L_S = safe_cholesky(S)
+        KT = cho_solve(L_S, HP)
+        nis, ll = nis_and_loglik(nu, S, L_S)
+    K = KT.T
     accepted = jnp.logical_and(available, nis <= gate)
-    dx = K @ nu
+    dx = jnp.sum(KT * nu[:, None], axis=0)
     x_plus = ins.retract(x, dx)
-    IKH = jnp.eye(ins.ERROR_DIM) - K @ H
-    P_plus = IKH @ P @ IKH.T + K @ R @ K.T
-    Greset = reset_jacobian(dx)
-    P_plus = symmetrize(Greset @ P_plus @ Greset.T)
+    A = P - _outer_sum(K, HP)
+    P_plus = A - _outer_sum(A @ H.T - _outer_sum(K, R), KT)
+    # reset G P G^T, G = reset_jacobian(dx): the identity except J_l(dtheta) on the attitude block
+    J = so3.jac_left(dx[6:9])
+    P_plus = P_plus.at[6:9, :].set(J @ P_plus[6:9, :])
+    P_plus = symmetrize(P_plus.at[:, 6:9].set(P_plus[:, 6:9] @ J.T))
     new = FilterState(x=x_plus, P=P_plus, pending=fs.pending)
     out = jax.tree_util.tree_map(lambda a, b: jnp.where(accepted, a, b), new, fs)
     diag = UpdateResult(

@@ -595,6 +595,7 @@ def run_epochs(
     checkpoint: bool = False,
     records: bool = True,
     core: nav.FilterCore | None = None,
+    slot_diag: bool = True,
 ) -> nav.RunOutput:
     """A deferred-covariance filter over an :class:`EpochLayout`: equal to
     ``nav.run(core, params, fs0, arrays)`` for ``core = pipeline.make_core(..., cfg)`` with
@@ -608,7 +609,12 @@ def run_epochs(
     records: False for the objectives of tuning, which read only the updates: then no block-end
     states are kept (``states`` is None, ``final`` the state after the last epoch) and ``diag``
     has one entry per epoch (leading axis E; epochs without an update have ``attempted``
-    False) instead of being scattered to the (B, K) slots; values equal the full run's."""
+    False) instead of being scattered to the (B, K) slots; values equal the full run's.
+    slot_diag: False keeps the block-end records but returns ``diag`` per epoch as well (the
+    update of epoch ``e`` is at flat slot ``layout.diag_slot[e]``, ``b * K + k``): what
+    ``pipeline.run_filter`` reads. The (B, K) slot arrays of ``nav.run``'s contract are ~0.2 GB
+    per hour of 200 Hz IMU for the one slot in ~40 that holds a fix; filling them is a third
+    of the hour's run time."""
     yaw = bool(getattr(params, "yaw_aiding", False))
     if params.mode != layout.mode or yaw != layout.yaw_aiding:
         raise ValueError(f"layout built for mode {layout.mode!r} (yaw aiding {layout.yaw_aiding}), "
@@ -677,10 +683,14 @@ def run_epochs(
 
     pend0 = jax.tree_util.tree_map(pend_of, empty, fs0.pending)
     states = FilterState(x=st_x, P=all_P, pending=pend0)
+    final = jax.tree_util.tree_map(lambda a: a[-1], states)
+    if not slot_diag:
+        diags = nav._unpack_diag(pdiag, dims)
+        ll = sum(jnp.sum(jnp.where(d.accepted, d.loglik, 0.0)) for d in diags)
+        return nav.RunOutput(states=states, diag=diags, loglik=ll, final=final)
     BK = layout.B * layout.K
     dense = jnp.zeros((BK + 1, pdiag.shape[-1]), pdiag.dtype).at[layout.diag_slot].set(pdiag, mode="drop")
     dense = dense[:BK].reshape(layout.B, layout.K, -1)
     diags = nav._unpack_diag(dense, dims)
     ll = sum(jnp.sum(jnp.where(d.accepted, d.loglik, 0.0)) for d in diags)
-    final = jax.tree_util.tree_map(lambda a: a[-1], states)
     return nav.RunOutput(states=states, diag=diags, loglik=ll, final=final)
