@@ -413,22 +413,36 @@ def run_filter(
             total=n_blocks, desc=f"{ftype} {log.source}", unit="epoch", leave=False, disable=None
         )
     run_epochs = _epoch_runner(cfg, core, params, tl, C) if uses_epoch_engine(cfg, core) else None
+
+    def collect(out, slot, s: int, m: int) -> None:  # host copies of one chunk's results
+        stamps = tl.slot_stamp_ns[s : s + m]
+        if slot is not None:
+            diags.append([_attempted_epoch_updates(d, slot, stamps) for d in out.diag])
+        else:
+            diags.append([_attempted_updates(d, m, stamps) for d in out.diag])
+        xs.append(jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out.states.x))
+        Ps.append(np.asarray(out.states.P[:m]))
+        if bar is not None:
+            bar.update(m)
+
+    # one chunk in flight: chunk k + 1 is dispatched (JAX runs it asynchronously, from the
+    # device-side final state of chunk k) before chunk k's results are copied to the host, so
+    # the host work (the next layout, the copies) overlaps the filter instead of following it
+    in_flight = None
     for s in range(0, n_blocks, C):
         chunk = tl.arrays(s, s + C)  # dense for this chunk only
         m = chunk["dt"].shape[0]
-        stamps = tl.slot_stamp_ns[s : s + m]
         if run_epochs is not None:
             out, slot = run_epochs(fs, chunk)
-            diags.append([_attempted_epoch_updates(d, slot, stamps) for d in out.diag])
         else:
-            out = _run_chunk(core, params, fs, _pad_blocks(chunk, C))
-            diags.append([_attempted_updates(d, m, stamps) for d in out.diag])
+            out, slot = _run_chunk(core, params, fs, _pad_blocks(chunk, C)), None
         fs = jax.tree_util.tree_map(lambda a: a[m - 1], out.states)
-        xs.append(jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out.states.x))
-        Ps.append(np.asarray(out.states.P[:m]))
+        if in_flight is not None:
+            collect(*in_flight)
+        in_flight = (out, slot, s, m)
         del out
-        if bar is not None:
-            bar.update(m)
+    collect(*in_flight)
+    del in_flight
     if bar is not None:
         bar.close()
     cat = lambda *xs: np.concatenate(xs)  # noqa: E731

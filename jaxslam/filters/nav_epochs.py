@@ -214,21 +214,22 @@ def build_epoch_layout(
     starts, stops = starts[ok], stops[ok]
     lengths = stops - starts
     M = int(epoch_len) if epoch_len else _round_up(int(np.ceil(np.percentile(lengths, 99))), epoch_multiple)
-    pieces = []
-    for s0, s1 in zip(starts, stops):
-        n_chunks = -(-(s1 - s0) // M)
-        first = (s1 - s0) - (n_chunks - 1) * M  # short chunk first: the update slot ends a full one
-        cuts = [s0] + [s0 + first + i * M for i in range(n_chunks - 1)] + [s1]
-        pieces += list(zip(cuts[:-1], cuts[1:]))
-    E_need = len(pieces)
+    # pieces of M slots at most per stretch, the short one first (the update slot ends a full one)
+    n_chunks = -(-lengths // M)
+    first = lengths - (n_chunks - 1) * M
+    st = np.repeat(np.arange(lengths.size), n_chunks)  # stretch of each piece
+    j = np.arange(st.size) - np.repeat(np.cumsum(n_chunks) - n_chunks, n_chunks)  # piece in stretch
+    p0 = starts[st] + np.where(j == 0, 0, first[st] + (j - 1) * M)
+    p1 = np.where(j == n_chunks[st] - 1, stops[st], starts[st] + first[st] + j * M)
+    E_need = st.size
     E = E_need if n_epochs is None else int(n_epochs)
     if E < E_need:
         raise ValueError(f"n_epochs {E} is smaller than the {E_need} epochs the timeline needs")
 
     # --- slot table (E, M) of positions in ``real`` (-1 padding)
     pos = np.full((E, M), -1, dtype=np.int64)
-    for e, (s0, s1) in enumerate(pieces):
-        pos[e, : s1 - s0] = np.arange(s0, s1)
+    m_idx = np.arange(M)[None, :]
+    pos[:E_need] = np.where(m_idx < (p1 - p0)[:, None], p0[:, None] + m_idx, -1)
     valid = pos >= 0
     src = np.where(valid, real[np.maximum(pos, 0)], 0)  # flat slot index
     fl_e = np.where(valid, fl_r[np.maximum(pos, 0)], False)
@@ -270,25 +271,23 @@ def build_epoch_layout(
     rec_slot = last_kept[block_last] if n_real else np.full(B, -1)
     rec_e = np.where(rec_slot >= 0, slot_epoch[np.maximum(rec_slot, 0)], -1)
     rec_m = np.where(rec_slot >= 0, slot_m[np.maximum(rec_slot, 0)], -1)
-    uniq = sorted(set(zip(rec_e[rec_e >= 0].tolist(), rec_m[rec_e >= 0].tolist())))
-    per_epoch: dict[int, list[int]] = {}
-    for e, m in uniq:
-        per_epoch.setdefault(e, []).append(m)
-    J = max([len(v) for v in per_epoch.values()] + [1, int(n_records or 1)])
+    # distinct (epoch, slot) records in time order; j = rank of a record within its epoch
+    has_rec = rec_e >= 0
+    keys = np.unique(rec_e[has_rec] * M + rec_m[has_rec])
+    u_e, u_m = keys // M, keys % M
+    u_j = np.arange(keys.size) - np.searchsorted(u_e, u_e, side="left")
+    J = max(int(u_j.max()) + 1 if keys.size else 1, int(n_records or 1))
     rec_x = np.zeros((E, J), dtype=np.int64)
     rec_p = np.zeros((E, J), dtype=np.int64)
     rec_post = np.zeros((E, J), dtype=bool)
-    which = {}
     cumfl = np.cumsum(fl_e, axis=1)  # flushes at or before the slot
-    for e, ms in per_epoch.items():
-        for j, m in enumerate(ms):
-            rec_x[e, j] = m + 1
-            rec_p[e, j] = cumfl[e, m]
-            rec_post[e, j] = bool(last_upd[e]) and m == n_in[e] - 1
-            which[(e, m)] = e * J + j
-    block_rec = np.array(
-        [which[(e, m)] if e >= 0 else -1 for e, m in zip(rec_e.tolist(), rec_m.tolist())], dtype=np.int64
-    )
+    rec_x[u_e, u_j] = u_m + 1
+    rec_p[u_e, u_j] = cumfl[u_e, u_m]
+    rec_post[u_e, u_j] = last_upd[u_e] & (u_m == n_in[u_e] - 1)
+    block_rec = np.full(B, -1, dtype=np.int64)
+    if keys.size:
+        k = np.searchsorted(keys, rec_e[has_rec] * M + rec_m[has_rec])
+        block_rec[has_rec] = u_e[k] * J + u_j[k]
     return EpochLayout(
         dt=dt_e, gyro=gyro_e, accel=accel_e, seg=seg.astype(np.int32), n_flush=n_flush.astype(np.int32),
         fix_gyro=fix_gyro, fix_y=fix_y, fix_cov=fix_cov, fix_has=fix_has,

@@ -96,6 +96,15 @@ class Timeline:
         }
 
 
+def _sorted_unique(a: np.ndarray) -> np.ndarray:
+    """``np.unique`` of a 1-D integer array by sorting (numpy 2's default hash-based unique
+    takes ~0.7 s on the 0.7 M stamps of an hour of 200 Hz IMU, sorting ~0.03 s)."""
+    a = np.sort(a, kind="stable")
+    if a.size == 0:
+        return a
+    return a[np.concatenate([[True], a[1:] != a[:-1]])]
+
+
 def build_timeline(
     imu_stamp_ns: np.ndarray,
     gyro: np.ndarray,
@@ -131,7 +140,7 @@ def build_timeline(
         used.append(int(inside.sum()))
         outside.append(int((~inside).sum()))
         times.append(stamps[inside])
-    ev_t = np.unique(np.concatenate(times))
+    ev_t = _sorted_unique(np.concatenate(times))
     n_ev = ev_t.shape[0]
     sample = np.searchsorted(t_imu, ev_t, side="left")  # t_{k-1} < t <= t_k
     prev_t = np.concatenate([[t0], ev_t[:-1]])
@@ -142,7 +151,7 @@ def build_timeline(
     for stamps, _, _ in gnss:
         stamps = np.asarray(stamps, dtype=np.int64)
         ev_of.append(np.searchsorted(ev_t, stamps[(stamps > t0) & (stamps <= t_end)]))
-    fix_ev = np.unique(np.concatenate([np.zeros(0, np.int64)] + ev_of))
+    fix_ev = _sorted_unique(np.concatenate([np.zeros(0, np.int64)] + ev_of))
     n_fix = fix_ev.shape[0]
     fix_y = np.zeros((n_fix, n_ant, 3))
     fix_cov = np.full((n_fix, n_ant, 3, 3), np.nan)
