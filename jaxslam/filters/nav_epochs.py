@@ -59,11 +59,13 @@ indices), the per-slot diagnostics are scattered back to the ``(B, K)`` slots. T
 summation orders (prefix products, segment sums), ~1e-13 relative on a state and far below the
 filter's noise after an hour (``tests/test_nav_epochs.py``).
 
-Cost: per epoch a fixed number of XLA thunks (~430 for 40 IMU slots and two antennas, of which
-~230 are the two updates, ~50 the nominal prefix) instead of ~80 per IMU slot. Small matrix
-products inside the prefix levels are spelled as broadcast multiply-adds (:func:`_bmm`,
+Cost: per epoch a fixed number of XLA thunks (~280 for 40 IMU slots and two antennas, of which
+~135 are the two updates and ~65 the covariance flushes) instead of ~80 per IMU slot. Small
+matrix products inside the prefix levels are spelled as broadcast multiply-adds (:func:`_bmm`,
 :func:`_bmm_terms`) so that XLA fuses each level into a few loops rather than emitting a
-library call per product.
+library call per product. ``run_filter`` asks for per-epoch diagnostics (``slot_diag=False``):
+scattering them into ``nav.run``'s dense (B, K) slot arrays cost 8-14% of the run
+(interleaved runs of 10 min and 1 h).
 """
 
 from __future__ import annotations
