@@ -321,5 +321,37 @@ def test_eskf_small_cholesky_and_semidefinite_innovation():
     y = x.p + 1e-3
     out, d = eskf.update(fs, h, y, jnp.zeros((3, 3)))
     assert np.all(np.isfinite(np.asarray(out.P))) and np.isfinite(float(d.nis)) and float(d.nis) > 1e6
+    # the same as the LAPACK path with the repaired factor (gaussian.safe_cholesky of S)
+    from jaxslam.filters.gaussian import cho_solve, safe_cholesky
+
+    H = np.asarray(jax.jacfwd(lambda dd: h(ins.retract(x, dd)))(jnp.zeros(15)))
+    Pn = np.asarray(P0)
+    S = H @ Pn @ H.T
+    L = safe_cholesky(jnp.asarray(S))
+    KT = np.asarray(cho_solve(L, jnp.asarray(H @ Pn)))
+    nu = np.asarray(y - x.p)
+    z = np.linalg.solve(np.asarray(L), nu)
+    dx = KT.T @ nu
+    IKH = np.eye(15) - KT.T @ H
+    G = np.asarray(eskf.reset_jacobian(jnp.asarray(dx)))
+    P_ref = G @ (IKH @ Pn @ IKH.T) @ G.T
+    assert abs(float(d.nis) - float(z @ z)) <= 1e-9 * float(z @ z)
+    np.testing.assert_allclose(np.asarray(out.P), P_ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(out.x.p), np.asarray(ins.retract(x, jnp.asarray(dx)).p), rtol=0, atol=1e-12)
     g = jax.grad(loss)(y)
     assert np.all(np.isfinite(np.asarray(g)))
+    # batched over R (the cond becomes a select: both branches differentiated), a singular and
+    # a healthy S: the gradient in y stays finite, the healthy one equals the unbatched gradient
+    Rs = jnp.stack([jnp.zeros((3, 3)), 0.5 * jnp.eye(3)])
+
+    def loss_yR(yy, R):
+        out, dd = eskf.update(fs, h, yy, R)
+        return jnp.sum(out.P) + dd.nis + jnp.sum(out.x.p)
+
+    gb = jax.vmap(jax.grad(loss_yR), in_axes=(None, 0))(y, Rs)
+    assert np.all(np.isfinite(np.asarray(gb)))
+    np.testing.assert_allclose(np.asarray(gb[1]), np.asarray(jax.grad(loss_yR)(y, Rs[1])), rtol=1e-12, atol=1e-14)
+    # a tiny first pivot next to large off-diagonals: the factor stays finite when it fails
+    Mt = jnp.asarray([[1e-300, 1e150, 1e150], [1e150, 1.0, 0.0], [1e150, 0.0, 1.0]])
+    Lt, okt = eskf._chol_small(Mt)
+    assert not bool(okt) and np.all(np.isfinite(np.asarray(Lt)))

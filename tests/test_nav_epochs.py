@@ -368,3 +368,66 @@ def test_ukfm_epoch_segments_equal_sequential_preintegration():
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max() + 1e-300,
                                        err_msg=f"row {r} {name}")
     assert float(nav_ukfm.PreintPending(packed[S]).T) == 0.0
+
+
+def test_epoch_layout_invariants_on_random_timelines():
+    """``build_epoch_layout`` on 200 random timelines (padding slots, GNSS-only slots, dropouts,
+    split stretches, one or two antennas, both modes, padded shapes): the epochs' slots are the
+    kept slots (``dt > 0`` or an update) in time order, each once; an update slot only ends an
+    epoch, with its fixes and flat slot index; epochs hold at most M slots; flush segments
+    are non-decreasing and within ``n_flush``; every block's record is the epoch entry of the
+    last kept slot at or before its end (``-1`` before any)."""
+    rng = np.random.default_rng(0)
+    checked = 0
+    for trial in range(200):
+        B, K, A = int(rng.integers(1, 25)), int(rng.integers(1, 25)), int(rng.integers(1, 3))
+        dt = np.where(rng.random((B, K)) < 0.8, 0.005, 0.0)
+        has = rng.random((B, K, A)) < rng.choice([0.0, 0.02, 0.1, 0.5])
+        if trial % 5 == 0:
+            has[B // 3 : 2 * B // 3] = False  # dropout
+        gyro = rng.normal(size=(B, K, 3)) + 10.0  # nonzero marker of every slot
+        arrays = dict(dt=dt, gyro=gyro, accel=rng.normal(size=(B, K, 3)), y=rng.normal(size=(B, K, A, 3)),
+                      cov=rng.normal(size=(B, K, A, 3, 3)), has=has)
+        mode = "position_heading" if A == 2 and trial % 2 else "positions"
+        kw = dict(epoch_len=[None, 4, 8][trial % 3])
+        if trial % 4 == 0:
+            kw.update(n_segments=9, n_records=5)
+        lay = nav_epochs.build_epoch_layout(arrays, float(rng.choice([0.01, 0.02, 0.05])), mode, **kw)
+        if trial % 4 == 1:
+            lay = nav_epochs.build_epoch_layout(arrays, lay.interval_s, mode, n_epochs=lay.dt.shape[0] + 2, **kw)
+        upd = nav_epochs._update_slots(has, mode).reshape(-1)
+        keep = (dt.reshape(-1) != 0.0) | upd
+        g_flat = gyro.reshape(-1, 3)
+        E, M = lay.dt.shape
+        valid = np.asarray(lay.gyro)[..., 0] != 0.0
+        if not keep.any():
+            assert not valid.any()
+            continue
+        # kept slots in order, each once; epochs are filled from their first entry
+        np.testing.assert_array_equal(np.asarray(lay.gyro)[valid], g_flat[keep])
+        n_in = valid.sum(axis=1)
+        assert np.all(valid == (np.arange(M)[None] < n_in[:, None]))
+        src = np.flatnonzero(keep)
+        pos = np.cumsum(n_in) - n_in  # first kept-slot index of each epoch
+        for e in range(E):
+            sl = src[pos[e] : pos[e] + n_in[e]]
+            assert not upd[sl[:-1]].any(), "an update inside an epoch"
+            ends_upd = n_in[e] > 0 and upd[sl[-1]]
+            assert bool(np.asarray(lay.fix_has)[e].any()) == bool(ends_upd and has.reshape(-1, A)[sl[-1]].any())
+            assert int(lay.diag_slot[e]) == (int(sl[-1]) if ends_upd else B * K)
+            seg = np.asarray(lay.seg)[e, : n_in[e]]
+            assert np.all(np.diff(seg) >= 0) and np.all(seg <= int(lay.n_flush[e]))
+        # block records
+        J = lay.rec_x.shape[1]
+        last_kept = np.maximum.accumulate(np.where(keep, np.arange(B * K), -1))
+        for b in range(B):
+            r = int(lay.block_rec[b])
+            lk = last_kept[b * K + K - 1]
+            if lk < 0:
+                assert r == -1
+                continue
+            e, j = divmod(r, J)
+            m = int(lay.rec_x[e, j]) - 1
+            np.testing.assert_array_equal(np.asarray(lay.gyro)[e, m], g_flat[lk])
+        checked += 1
+    assert checked > 150

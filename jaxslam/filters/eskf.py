@@ -210,26 +210,27 @@ def _chol_small(M: Float[Array, "d d"]) -> tuple[Float[Array, "d d"], Bool[Array
     """Lower Cholesky factor of a symmetric ``d x d`` matrix, ``d <= 3``, in closed form (the
     unblocked ``potf2`` recurrence, elementwise ops only: XLA fuses it with its neighbours
     instead of a LAPACK call per update), and whether ``M`` factored (every pivot ``> 0``, as
-    ``jnp.linalg.cholesky``). A pivot that is not positive is replaced by 1, so the factor is
-    finite (garbage) when ``ok`` is False and its derivative is never ``0 * NaN``."""
+    ``jnp.linalg.cholesky``). From the first pivot that is not positive on, the pivots are
+    replaced by 1 and the other entries by 0: the factor is then finite garbage (``ok`` False)
+    and its derivative is never ``0 * inf`` (under ``vmap`` the caller's ``cond`` is a select,
+    so both branches are differentiated)."""
     d = M.shape[0]
     L = [[None] * d for _ in range(d)]
-    ok = jnp.asarray(True)
+    ok = jnp.all(jnp.isfinite(M))
     for j in range(d):
         piv = M[j, j]
         for k in range(j):
             piv = piv - L[j][k] * L[j][k]
-        good = piv > 0.0
-        ok = jnp.logical_and(ok, good)
-        L[j][j] = jnp.sqrt(jnp.where(good, piv, 1.0))
+        ok = jnp.logical_and(ok, piv > 0.0)
+        L[j][j] = jnp.sqrt(jnp.where(ok, piv, 1.0))
         for i in range(j + 1, d):
             a = M[i, j]
             for k in range(j):
                 a = a - L[i][k] * L[j][k]
-            L[i][j] = a / L[j][j]
+            L[i][j] = jnp.where(ok, a, 0.0) / L[j][j]
     z = jnp.zeros((), M.dtype)
     rows = [jnp.stack([L[i][j] if j <= i else z for j in range(d)]) for i in range(d)]
-    return jnp.stack(rows), jnp.logical_and(ok, jnp.all(jnp.isfinite(M)))
+    return jnp.stack(rows), ok
 
 
 def _fwd_small(L: Float[Array, "d d"], b: Float[Array, "d ..."]) -> Float[Array, "d ..."]:
@@ -257,7 +258,9 @@ def _bwd_small(L: Float[Array, "d d"], b: Float[Array, "d ..."]) -> Float[Array,
 
 def _factor_small(S: Float[Array, "d d"]) -> Float[Array, "d d"]:
     """``safe_cholesky(S)`` for ``d <= 3``: the closed form, and the repaired factorisation
-    (eigenvalue floor, ``gaussian.safe_cholesky``) under a ``cond`` only when it fails."""
+    (eigenvalue floor, ``gaussian.safe_cholesky``) under a ``cond`` only when it fails. Under
+    ``vmap`` with a batched ``S`` (tuning over candidate parameters) the ``cond`` is a select
+    and both branches run: no faster than LAPACK there, and still finite."""
     L, ok = _chol_small(S)
     return jax.lax.cond(ok, lambda S: L, safe_cholesky, S)
 
