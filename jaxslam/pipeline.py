@@ -415,11 +415,7 @@ def run_filter(
     run_epochs = _epoch_runner(cfg, core, params, tl, C) if uses_epoch_engine(cfg, core) else None
 
     def collect(out, slot, s: int, m: int) -> None:  # host copies of one chunk's results
-        stamps = tl.slot_stamp_ns[s : s + m]
-        if slot is not None:
-            diags.append([_attempted_epoch_updates(d, slot, stamps) for d in out.diag])
-        else:
-            diags.append([_attempted_updates(d, m, stamps) for d in out.diag])
+        diags.append([_attempted_updates(d, tl.slot_stamp_ns[s : s + m], m, slot) for d in out.diag])
         xs.append(jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out.states.x))
         Ps.append(np.asarray(out.states.P[:m]))
         if bar is not None:
@@ -452,26 +448,23 @@ def run_filter(
     return _solution(log, cfg, prep, params, fs0, x_blocks, P_blocks, streams, ftype, time.perf_counter() - t_start)
 
 
-def _attempted_updates(d, m: int, slot_stamp_ns: np.ndarray) -> dict:
-    """The diagnostics ``d`` (leading axes ``(B, K)``, first ``m`` blocks real) of the slots
-    where the update was attempted, with their stamps: ``{stamp_ns, innovation, S, nis,
-    accepted, loglik}`` (host arrays, slot order)."""
-    mask = np.asarray(d.attempted[:m])
-    out = {"stamp_ns": slot_stamp_ns[mask]}
+def _attempted_updates(d, slot_stamp_ns: np.ndarray, m: int, slot: np.ndarray | None = None) -> dict:
+    """The diagnostics ``d`` of the slots where the update was attempted, with their stamps:
+    ``{stamp_ns, innovation, S, nis, accepted, loglik}`` (host arrays, slot order).
+    ``slot`` None: ``d`` has leading axes ``(B, K)`` (``nav.run``), the first ``m`` blocks
+    real; else ``d`` is per epoch (``run_epochs(slot_diag=False)``) and ``slot`` (E,) the flat
+    slot ``b * K + k`` of each epoch's update (``layout.diag_slot``; epochs are in time order)."""
+    if slot is None:
+        mask = np.asarray(d.attempted[:m])
+        stamps = slot_stamp_ns[mask]
+        take = lambda a: np.asarray(a[:m])[mask]  # noqa: E731
+    else:
+        mask = np.asarray(d.attempted)
+        stamps = slot_stamp_ns.reshape(-1)[slot[mask]]
+        take = lambda a: np.asarray(a)[mask]  # noqa: E731
+    out = {"stamp_ns": stamps}
     for k in ("innovation", "S", "nis", "accepted", "loglik"):
-        out[k] = np.asarray(getattr(d, k)[:m])[mask]
-    return out
-
-
-def _attempted_epoch_updates(d, slot: np.ndarray, slot_stamp_ns: np.ndarray) -> dict:
-    """:func:`_attempted_updates` of the epoch engine's per-epoch diagnostics ``d`` (leading
-    axis E, ``run_epochs(slot_diag=False)``); ``slot`` (E,) the flat slot ``b * K + k`` of each
-    epoch's update (``layout.diag_slot``). Epochs are in time order, so the result is in slot
-    order as the dense path's."""
-    mask = np.asarray(d.attempted)
-    out = {"stamp_ns": slot_stamp_ns.reshape(-1)[slot[mask]]}
-    for k in ("innovation", "S", "nis", "accepted", "loglik"):
-        out[k] = np.asarray(getattr(d, k))[mask]
+        out[k] = take(getattr(d, k))
     return out
 
 

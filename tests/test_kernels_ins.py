@@ -117,3 +117,15 @@ def test_batched_step_broadcasts_one_input_over_points():
         ref = _reference_propagate(x, gyro, accel, 0.005, params, W[i])
         for fa, fb in zip(out, jax.tree.leaves(ref)):
             np.testing.assert_allclose(np.asarray(fa[i]), np.asarray(fb), atol=1e-13)
+
+
+def test_mm_terms_equals_matmul_batched():
+    """``mm_terms`` (a @ b as explicit broadcast products) equals ``jnp.matmul`` to 1e-14 for
+    inner dimensions 1-15 and batched leading axes."""
+    rng = np.random.default_rng(4)
+    for n, k, m, lead in [(15, 3, 15, ()), (3, 15, 15, ()), (7, 4, 4, (5,)), (3, 9, 6, (2, 3)), (4, 1, 2, ())]:
+        a = jnp.asarray(rng.normal(size=lead + (n, k)))
+        b = jnp.asarray(rng.normal(size=lead + (k, m)))
+        out = kins.mm_terms(a, b)
+        assert out.shape == lead + (n, m)
+        np.testing.assert_allclose(np.asarray(out), np.asarray(a @ b), rtol=0, atol=1e-14 * k)

@@ -265,16 +265,6 @@ def _factor_small(S: Float[Array, "d d"]) -> Float[Array, "d d"]:
     return jax.lax.cond(ok, lambda S: L, safe_cholesky, S)
 
 
-def _outer_sum(a: Float[Array, "n d"], b: Float[Array, "d m"]) -> Float[Array, "n m"]:
-    """``a @ b`` for a small inner dimension ``d`` (the rank-``d`` terms of the update) as ``d``
-    broadcast products: elementwise, so it fuses with the surrounding ops instead of a library
-    call per product (the products over the 15 error states stay dots: faster here)."""
-    out = a[:, 0:1] * b[0:1, :]
-    for k in range(1, a.shape[1]):
-        out = out + a[:, k : k + 1] * b[k : k + 1, :]
-    return out
-
-
 def update(
     fs: FilterState,
     h: Callable[[ins.NavState], Array],
@@ -321,8 +311,9 @@ def update(
     accepted = jnp.logical_and(available, nis <= gate)
     dx = jnp.sum(KT * nu[:, None], axis=0)
     x_plus = ins.retract(x, dx)
-    A = P - _outer_sum(K, HP)
-    P_plus = A - _outer_sum(A @ H.T - _outer_sum(K, R), KT)
+    # rank-d terms as broadcast products (they fuse; the products over the 15 states stay dots)
+    A = P - _kins.mm_terms(K, HP)
+    P_plus = A - _kins.mm_terms(A @ H.T - _kins.mm_terms(K, R), KT)
     # reset G P G^T, G = reset_jacobian(dx): the identity except J_l(dtheta) on the attitude block
     J = so3.jac_left(dx[6:9])
     P_plus = P_plus.at[6:9, :].set(J @ P_plus[6:9, :])

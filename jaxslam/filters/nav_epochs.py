@@ -62,7 +62,7 @@ filter's noise after an hour (``tests/test_nav_epochs.py``).
 Cost: per epoch a fixed number of XLA thunks (~280 for 40 IMU slots and two antennas, of which
 ~135 are the two updates and ~65 the covariance flushes) instead of ~80 per IMU slot. Small
 matrix products inside the prefix levels are spelled as broadcast multiply-adds (:func:`_bmm`,
-:func:`_bmm_terms`) so that XLA fuses each level into a few loops rather than emitting a
+:func:`jaxslam.kernels._ins.mm_terms`) so that XLA fuses each level into a few loops rather than emitting a
 library call per product. ``run_filter`` asks for per-epoch diagnostics (``slot_diag=False``):
 scattering them into ``nav.run``'s dense (B, K) slot arrays cost 8-14% of the run
 (interleaved runs of 10 min and 1 h).
@@ -309,16 +309,6 @@ def _bmm(a: Array, b: Array) -> Array:
     return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
 
 
-def _bmm_terms(a: Array, b: Array) -> Array:
-    """``a @ b`` as an explicit sum of ``k`` broadcast products (elementwise only): for the
-    affine prefix, where XLA would turn the multiply-reduce of :func:`_bmm` into a (much
-    slower, for 7 x 4 x 4) library-call fusion."""
-    out = a[..., :, 0:1] * b[..., 0:1, :]
-    for k in range(1, a.shape[-1]):
-        out = out + a[..., :, k : k + 1] * b[..., k : k + 1, :]
-    return out
-
-
 def _prefix(combine, elems: Array, ident: Array) -> Array:
     """Inclusive Hillis-Steele scan over the leading axis (n) of one packed array under an
     associative ``combine(earlier, later)``: ``ceil(log2 n)`` levels, each one elementwise pass
@@ -344,7 +334,7 @@ def _compose_affine(a: Array, b: Array) -> Array:
     ``G = [[A, c], [0, 1]]``, ``H = [Bm, d]``; ``b`` after ``a``:
     ``[G_b G_a; H_a + H_b G_a] = [G_b; H_b] G_a + [0; H_a]``."""
     Ga = a[..., :4, :]
-    return _bmm_terms(b, Ga) + jnp.concatenate([jnp.zeros_like(Ga), a[..., 4:, :]], axis=-2)
+    return _kins.mm_terms(b, Ga) + jnp.concatenate([jnp.zeros_like(Ga), a[..., 4:, :]], axis=-2)
 
 
 def nominal_prefix(
@@ -451,8 +441,8 @@ def _error_dynamics_apply(Rm: Array, Rfm: Array, params: ins.InsParams):
     ia, ig = params.noise.inv_tau_a, params.noise.inv_tau_g
 
     def apply(X):
-        r1 = _bmm_terms(C1, X[:, 3:12])
-        r2 = _bmm_terms(C2, jnp.concatenate([X[:, 6:9], X[:, 12:15]], axis=1))
+        r1 = _kins.mm_terms(C1, X[:, 3:12])
+        r2 = _kins.mm_terms(C2, jnp.concatenate([X[:, 6:9], X[:, 12:15]], axis=1))
         return jnp.concatenate([X[:, 3:6], r1, r2, -ia * X[:, 9:12], -ig * X[:, 12:15]], axis=1)
 
     return apply
@@ -614,8 +604,8 @@ def run_epochs(
     slot_diag: False keeps the block-end records but returns ``diag`` per epoch as well (the
     update of epoch ``e`` is at flat slot ``layout.diag_slot[e]``, ``b * K + k``): what
     ``pipeline.run_filter`` reads. The (B, K) slot arrays of ``nav.run``'s contract are ~0.2 GB
-    per hour of 200 Hz IMU for the one slot in ~40 that holds a fix; filling them is a third
-    of the hour's run time."""
+    per hour of 200 Hz IMU for the one slot in ~40 that holds a fix; filling them cost 8-14 %
+    of the run."""
     yaw = bool(getattr(params, "yaw_aiding", False))
     if params.mode != layout.mode or yaw != layout.yaw_aiding:
         raise ValueError(f"layout built for mode {layout.mode!r} (yaw aiding {layout.yaw_aiding}), "
@@ -685,13 +675,10 @@ def run_epochs(
     pend0 = jax.tree_util.tree_map(pend_of, empty, fs0.pending)
     states = FilterState(x=st_x, P=all_P, pending=pend0)
     final = jax.tree_util.tree_map(lambda a: a[-1], states)
-    if not slot_diag:
-        diags = nav._unpack_diag(pdiag, dims)
-        ll = sum(jnp.sum(jnp.where(d.accepted, d.loglik, 0.0)) for d in diags)
-        return nav.RunOutput(states=states, diag=diags, loglik=ll, final=final)
-    BK = layout.B * layout.K
-    dense = jnp.zeros((BK + 1, pdiag.shape[-1]), pdiag.dtype).at[layout.diag_slot].set(pdiag, mode="drop")
-    dense = dense[:BK].reshape(layout.B, layout.K, -1)
-    diags = nav._unpack_diag(dense, dims)
+    if slot_diag:  # scattered to the (B, K) slots
+        BK = layout.B * layout.K
+        pdiag = jnp.zeros((BK + 1, pdiag.shape[-1]), pdiag.dtype).at[layout.diag_slot].set(pdiag, mode="drop")
+        pdiag = pdiag[:BK].reshape(layout.B, layout.K, -1)
+    diags = nav._unpack_diag(pdiag, dims)
     ll = sum(jnp.sum(jnp.where(d.accepted, d.loglik, 0.0)) for d in diags)
     return nav.RunOutput(states=states, diag=diags, loglik=ll, final=final)

@@ -24,6 +24,7 @@ from jaxslam.lie import _numerics as nm
 
 __all__ = [
     "mv",
+    "mm_terms",
     "mtv",
     "mm",
     "mmt",
@@ -54,6 +55,17 @@ def mm(A: Float[Array, "... 3 3"], B: Float[Array, "... 3 3"]) -> Float[Array, "
         + A[..., :, 1, None] * B[..., None, 1, :]
         + A[..., :, 2, None] * B[..., None, 2, :]
     )
+
+
+def mm_terms(a: Float[Array, "... n k"], b: Float[Array, "... k m"]) -> Float[Array, "... n m"]:
+    """``a @ b`` for any small inner dimension ``k`` as an explicit sum of ``k`` broadcast
+    products (elementwise only): XLA fuses it with its neighbours instead of a library call or a
+    multiply-reduce fusion per product (the affine prefix of the epoch engine, the rank-d terms
+    of the ESKF update)."""
+    out = a[..., :, 0:1] * b[..., 0:1, :]
+    for k in range(1, a.shape[-1]):
+        out = out + a[..., :, k : k + 1] * b[..., k : k + 1, :]
+    return out
 
 
 def mmt(A: Float[Array, "... 3 3"], B: Float[Array, "... 3 3"]) -> Float[Array, "... 3 3"]:
