@@ -154,10 +154,20 @@ def test_tune_recovers_gnss_sigmas_and_nis_in_band(truth):
     np.testing.assert_allclose(np.exp(b.x), r.fitted, rtol=2e-3)
     assert b.fun == pytest.approx(r.objective_after * pb.scale, rel=1e-7)
     print("bfgs evaluations", b.n_eval)
-    # fit's 1-sigma uses the scoring's last Fisher information (at r.u): the same as a new pass
+    # the scoring's last step was checked by a forward pass only (its decrement was below
+    # FINAL_STEP_NATS): a derivative pass at r.u finds it within 0.05 standard errors of the
+    # optimum (decrement < 0.05^2 / 2 nats; 5e-5 nats, 0.01 standard errors, when written)
+    assert "final Newton step" in r.opt.message, r.opt.message
+    _, g, F = ob.value_grad_fisher(jnp.asarray(r.u), ob.make_problem([log], start, ts, "eskf"))
+    g, F = np.asarray(g), np.asarray(F)
+    remaining = 0.5 * g @ np.linalg.solve(F, g)
+    print("Newton decrement at the result", remaining)
+    assert remaining < 0.5 * 0.05**2  # nats
+    # fit's 1-sigma uses the scoring's last Fisher information (before that step): a new pass
+    # at r.u gives the same to well below the sigma's own uncertainty
     from jaxslam.tuning import uncertainty
 
-    np.testing.assert_allclose(r.sigma, uncertainty.laplace(pb, r.u).sigma, rtol=1e-10)
+    np.testing.assert_allclose(r.sigma, uncertainty.laplace(pb, r.u).sigma, rtol=1e-3)
     # warm start (what fit does, with stages of 120 s and 600 s, on missions over 4 min): scoring on
     # the first 10 s, then 15 s, then on the whole 40 s from there: the whole mission's optimum,
     # with fewer whole-mission evaluations
@@ -191,7 +201,9 @@ def test_warm_start_worse_on_the_whole_mission_is_not_used(truth, monkeypatch):
 
     monkeypatch.setattr(optimize, "minimize_scoring", fake)
     w = optimize.fit([log], start, SIGMA_KEYS, maxiter=100, warm_start_s=10.0, uncertainty=False)
-    assert len(calls) == 2 and w.opt.converged
+    # the stage, the whole mission from the stage's optimum (given up after its first evaluation,
+    # which is above the configuration's objective), the whole mission from the configuration
+    assert len(calls) == 3 and w.opt.converged
     st = w.opt.stages[0]
     assert st["used"] is False and st["objective_whole_missions"] > w.objective_before
     assert np.all(np.abs(w.fitted / np.array([0.015, 0.03, 0.015, 0.03]) - 1) < 0.10), w.fitted

@@ -316,7 +316,14 @@ def _value_grad_fisher(u: Float[Array, " n"], problem: Problem):
     return s * val, s * dval, s * fisher
 
 
-value_grad_fisher = eqx.filter_jit(_value_grad_fisher)
+# XLA:CPU (jaxlib 0.10.2) hands the tangent pass's small batched products (the n tangent copies of
+# the 15x15 covariance algebra) to its YNNPACK fusions, ~7x slower per call than its own loop
+# fusions for these shapes: without them the pass is 1.9-2.1x faster (300-600 s missions, 4
+# parameters, same results to 6e-14), while the forward filter is unaffected (measured
+# 2026-12-21). A compile option of these executables only.
+_TANGENT_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+value_grad_fisher = eqx.filter_jit(_value_grad_fisher, compiler_options=_TANGENT_COMPILER_OPTIONS)
 
 
 def _value_and_grad_fwd(u, problem):
@@ -358,7 +365,7 @@ def _observed_hessian(u, problem):
     return jax.jacfwd(lambda v: _value_and_grad_fwd(v, problem)[1])(u)
 
 
-observed_hessian = eqx.filter_jit(_observed_hessian)
+observed_hessian = eqx.filter_jit(_observed_hessian, compiler_options=_TANGENT_COMPILER_OPTIONS)
 
 
 def n_measurements(problem: Problem) -> int:

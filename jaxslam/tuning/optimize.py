@@ -67,6 +67,7 @@ class OptResult:
     restarts: list = dataclasses.field(default_factory=list)  # (initial x, fun, converged)
     stages: list = dataclasses.field(default_factory=list)  # earlier stages (warm start): dicts
     fisher: Optional[np.ndarray] = None  # Fisher information at x (scoring: its last evaluation)
+    nis: Optional[dict] = None  # NIS summary at x when the driver computed it (scoring's final check)
 
 
 # ---- evaluation recording (host callback inside the compiled solvers) ------------------------
@@ -345,10 +346,19 @@ def minimize_least_squares(
     return _best_of_starts(x0s, run)
 
 
-def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3):
+FINAL_STEP_NATS = 0.1  # scoring: below this Newton decrement, the last step is checked by a forward pass only
+START_REJECTED = "the objective at the start is above start_limit"
+
+
+def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3,
+                 final_step: float = FINAL_STEP_NATS, check: Optional[Callable] = None,
+                 start_limit: Optional[float] = None):
     """One Fisher-scoring run from ``u0`` on the (unscaled) ``problem``: see
-    :func:`minimize_scoring`. Returns ``(u, f, converged, iterations, message, F)`` with ``F``
-    the Fisher information at ``u``."""
+    :func:`minimize_scoring`. Returns ``(u, f, converged, iterations, message, F, info)`` with
+    ``F`` the Fisher information of the last derivative evaluation and ``info`` what
+    ``check(u)`` returned with the objective when the final step was checked by it (else None).
+    ``start_limit``: give up at once (message ``START_REJECTED``) when the objective at ``u0``
+    is above it."""
     from jaxslam.tuning.objectives import value_grad_fisher
 
     def evaluate(u):
@@ -367,14 +377,35 @@ def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3):
     u = np.asarray(u0, dtype=float)
     v, g, F = evaluate(u)
     if not (np.isfinite(v) and np.all(np.isfinite(g)) and np.all(np.isfinite(F))):
-        return u, v, False, 0, "the objective or its derivatives are not finite at the start", F
+        return u, v, False, 0, "the objective or its derivatives are not finite at the start", F, None
+    if start_limit is not None and not v <= start_limit:
+        return u, v, False, 0, START_REJECTED, F, None
     lam = lambda0
     for it in range(1, maxiter + 1):
         d_scale = np.maximum(np.diag(F), 1e-12 * max(float(np.max(np.diag(F))), 1e-300))
         floor = np.diag(1e-12 * d_scale)
         decrement = 0.5 * float(g @ solve(F + floor, g))  # expected NLL decrease of a full step
+        log.info("scoring iteration %d: Newton decrement %.3g nats", it, decrement)
         if decrement < tol:
-            return u, v, True, it - 1, "converged", F
+            return u, v, True, it - 1, "converged", F, None
+        if check is not None and decrement < final_step:
+            # Close to the optimum a full step contracts the decrement 100-1000-fold (Newton's
+            # method with the Fisher information for the Hessian; measured 0.73 -> 6e-4,
+            # 12.8 -> 0.014, 23 -> 0.0095 nats on bench_tuning's missions, < 0.1 -> 5e-5 on the
+            # 40-s test mission): from below 0.1 nats (0.45 standard errors from the optimum,
+            # decrement = |distance|^2 / 2 in the Fisher metric) the step ends within ~0.05
+            # standard errors of it, statistically the optimum, and is checked by the objective
+            # alone (a forward pass) instead of a derivative pass that would move it by less.
+            d = -solve(F + floor, g)
+            vn, info = check(u + d)
+            vn = float(vn)
+            _HISTORY.append(vn)
+            log.info("evaluation %d (forward only, final step): objective %.9g", len(_HISTORY), vn)
+            if np.isfinite(vn) and vn <= v:
+                return u + d, vn, True, it, (
+                    f"converged (final Newton step from a decrement of {decrement:.2g} nats, checked "
+                    "by the objective: within ~0.05 standard errors of the optimum)"
+                ), F, info
         while True:
             d = -solve(F + lam * np.diag(d_scale) + floor, g)
             vn, gn, Fn = evaluate(u + d)
@@ -386,16 +417,19 @@ def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3):
                 return u, v, False, it, (
                     f"Fisher scoring found no descent step (damping {lam:.1g}); the objective is "
                     "flat or not smooth here"
-                ), F
+                ), F, None
         # a barely damped step that changed nothing measurable: at the optimum up to rounding
         converged_f = lam <= lambda0 and abs(v - vn) < 1e-3 * tol
         u, v, g, F = u + d, vn, gn, Fn
         if converged_f:
-            return u, v, True, it, "converged (no further decrease)", F
-    return u, v, False, maxiter, f"Fisher scoring: Newton decrement {decrement:.3g} > tol {tol:g} after {maxiter} steps", F
+            return u, v, True, it, "converged (no further decrease)", F, None
+    return u, v, False, maxiter, (
+        f"Fisher scoring: Newton decrement {decrement:.3g} > tol {tol:g} after {maxiter} steps"
+    ), F, None
 
 
-def minimize_scoring(problem, x0s: Sequence, *, maxiter: int = 50, tol: float = 1e-6) -> OptResult:
+def minimize_scoring(problem, x0s: Sequence, *, maxiter: int = 50, tol: float = 1e-6,
+                     final_step: float = FINAL_STEP_NATS, start_limit: Optional[float] = None) -> OptResult:
     """Minimise the innovation NLL of ``problem`` (``kind="nll"``) by damped Fisher scoring from
     every start in ``x0s``; the best result (the other starts in ``restarts``).
 
@@ -403,21 +437,33 @@ def minimize_scoring(problem, x0s: Sequence, *, maxiter: int = 50, tol: float = 
     ``g`` of the unscaled NLL (one forward-mode pass per evaluation), ``lambda`` divided by 10
     after a step that lowers the NLL and multiplied by 10 (re-solving) otherwise. Converged when
     the Newton decrement ``g^T I^-1 g / 2`` (the NLL, in nats, a full step is expected to gain)
-    is below ``tol``."""
+    is below ``tol``, or, once it is below ``final_step`` nats (the point within
+    ``sqrt(2 final_step)`` standard errors of the optimum), after the full step if the objective
+    there (one forward pass, no derivatives: the costly evaluation saved) is not higher: that
+    step ends within ~0.05 standard errors of the optimum (its decrement contracts 100-1000-fold),
+    not necessarily within ``tol``; ``fisher`` is then the information before that step (the Laplace 1-sigma moves by
+    ~1e-4 relative) and ``nis`` the NIS summary at ``x`` from that pass. ``final_step=0``: off.
+    ``start_limit``: a start whose objective is above it is given up after its first evaluation
+    (``message`` :data:`START_REJECTED`, ``history[0]`` its objective)."""
     if problem.kind != "nll":
         raise ValueError("Fisher scoring needs the innovation NLL (objective 'nll'); use bfgs for 'nis'")
     problem = dataclasses.replace(problem, scale=1.0)
 
+    def check(u):
+        info, f = _nis_and_objective(problem, u)
+        return f, info
+
     def run(x0) -> OptResult:
         _HISTORY.clear()
         t0 = time.perf_counter()
-        u, fun, ok, nit, msg, F = _scoring_one(problem, x0, maxiter, tol)
-        if not ok:
+        u, fun, ok, nit, msg, F, info = _scoring_one(
+            problem, x0, maxiter, tol, final_step=final_step, check=check, start_limit=start_limit)
+        if not ok and msg != START_REJECTED:
             log.warning("scoring did not converge: %s", msg)
         return OptResult(
             x=np.asarray(u), fun=float(fun), converged=ok, n_iter=nit, n_eval=len(_HISTORY),
             history=list(_HISTORY), message=msg, seconds=time.perf_counter() - t0, method="scoring",
-            fisher=F,
+            fisher=F, nis=info,
         )
 
     return _best_of_starts(x0s, run)
@@ -529,8 +575,8 @@ def fit(
     steps. The result is the full missions' optimum, by the same convergence test;
     ``opt.stages`` records the earlier stages. When the last stage's result has a higher
     objective on the whole missions than the first start (a head too short to excite some
-    parameter), the whole-mission scoring starts from the configuration instead (one forward
-    pass to check; ``used: False`` in the stage). None or ``()``: off. Returns the fitted configuration, per-parameter initial / fitted /
+    parameter), the whole-mission scoring starts from the configuration instead (its first
+    evaluation from the warm start is the check; ``used: False`` in the stage). None or ``()``: off. Returns the fitted configuration, per-parameter initial / fitted /
     1-sigma (1-sigma from the NLL's Hessian, also when the objective is ``"nis"``), objective and
     NIS statistics before and after."""
     from jaxslam.tuning import objectives as ob
@@ -557,15 +603,18 @@ def fit(
                            "iterations": st.n_iter, "converged": st.converged, "objective": st.fun,
                            "seconds": st.seconds, "restarts": len(st.restarts)})
             x0s = [st.x]
-        if stages:  # a head that does not excite some parameter may mislead: keep the better start
-            f_stage = _nis_and_objective(problem, x0s[0])[1]
-            stages[-1]["objective_whole_missions"] = f_stage
-            if not f_stage <= f_before:
+        # a head that does not excite some parameter may mislead: the whole missions' scoring from
+        # the warm start gives up after its first evaluation if the objective there is above the
+        # configuration's, and starts from the configuration instead
+        opt = minimize_scoring(problem, x0s, maxiter=min(maxiter, 100), tol=tol,
+                               start_limit=f_before if stages else None)
+        if stages:
+            stages[-1]["objective_whole_missions"] = opt.history[0]
+            if opt.message == START_REJECTED:
                 log.warning("the warm start is worse on the whole missions (%.6g > %.6g): starting from "
-                            "the configuration instead", f_stage, f_before)
+                            "the configuration instead", opt.history[0], f_before)
                 stages[-1]["used"] = False
-                x0s = all_starts
-        opt = minimize_scoring(problem, x0s, maxiter=min(maxiter, 100), tol=tol)
+                opt = minimize_scoring(problem, all_starts, maxiter=min(maxiter, 100), tol=tol)
         opt.stages = stages
     elif method == "lm":
         if objective != "nis" or extra_term is not None:
@@ -580,7 +629,10 @@ def fit(
             f, x0s, sp, method, maxiter=maxiter, tol=tol, evaluate=lambda x: _nis_and_objective(sp, x)[1]
         )
     u = opt.x
-    nis_after, f_after = _nis_and_objective(problem, u)
+    if opt.nis is not None:  # the scoring's final step was checked by this very pass
+        nis_after, f_after = opt.nis, opt.fun
+    else:
+        nis_after, f_after = _nis_and_objective(problem, u)
     un = None
     sigma = np.full(ts.size, np.nan)
     if uncertainty:
