@@ -127,6 +127,8 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
         "fit_evals": fr.opt.n_eval + sum(st["evaluations"] for st in fr.opt.stages),
         "fit_warm_start_evals": sum(st["evaluations"] for st in fr.opt.stages),
         "fit_converged": fr.opt.converged,
+        "fit_message": fr.opt.message,
+        "fit_stage_messages": [st.get("message") for st in fr.opt.stages],
         "fit_fitted": fr.fitted.tolist(),
         "fit_sigma": fr.sigma.tolist(),
         "fit_in_band": {k: v["in_band"] for k, v in fr.nis_after.items()},

@@ -154,20 +154,22 @@ def test_tune_recovers_gnss_sigmas_and_nis_in_band(truth):
     np.testing.assert_allclose(np.exp(b.x), r.fitted, rtol=2e-3)
     assert b.fun == pytest.approx(r.objective_after * pb.scale, rel=1e-7)
     print("bfgs evaluations", b.n_eval)
-    # the scoring's last step was checked by a forward pass only (its decrement was below
-    # FINAL_STEP_NATS): a derivative pass at r.u finds it within 0.05 standard errors of the
-    # optimum (decrement < 0.05^2 / 2 nats; 5e-5 nats, 0.01 standard errors, when written)
-    assert "final Newton step" in r.opt.message, r.opt.message
+    # a derivative pass at r.u finds it within 0.05 standard errors of the optimum (decrement
+    # < 0.05^2 / 2 nats): by tol, or by a final Newton step checked by a forward pass (on this
+    # 40-s mission the check sees the decrease miss the decrement by > 10 %, the Fisher
+    # information being ~10 % off the Hessian, and scoring goes on to tol; 23 iterations)
+    print("scoring message", r.opt.message)
     _, g, F = ob.value_grad_fisher(jnp.asarray(r.u), ob.make_problem([log], start, ts, "eskf"))
     g, F = np.asarray(g), np.asarray(F)
     remaining = 0.5 * g @ np.linalg.solve(F, g)
     print("Newton decrement at the result", remaining)
     assert remaining < 0.5 * 0.05**2  # nats
-    # fit's 1-sigma uses the scoring's last Fisher information (before that step): a new pass
-    # at r.u gives the same to well below the sigma's own uncertainty
+    # fit's 1-sigma uses the scoring's last Fisher information (before a final step, if taken):
+    # a new pass at r.u gives the same to well below the sigma's own uncertainty
     from jaxslam.tuning import uncertainty
 
     np.testing.assert_allclose(r.sigma, uncertainty.laplace(pb, r.u).sigma, rtol=1e-3)
+    np.testing.assert_array_equal(r.uncertainty.hessian, 0.5 * (r.opt.fisher + r.opt.fisher.T))  # reused
     # warm start (what fit does, with stages of 120 s and 600 s, on missions over 4 min): scoring on
     # the first 10 s, then 15 s, then on the whole 40 s from there: the whole mission's optimum,
     # with fewer whole-mission evaluations
@@ -192,9 +194,12 @@ def test_warm_start_worse_on_the_whole_mission_is_not_used(truth, monkeypatch):
     real = optimize.minimize_scoring
     calls = []
 
+    outs = []
+
     def fake(problem, x0s, **kw):
         calls.append(len(problem.missions))
         out = real(problem, x0s, **kw)
+        outs.append((kw.get("start_limit"), out.message, out.n_eval))
         if len(calls) == 1:  # the 10 s stage
             out.x = np.asarray(x0s[0]) - 3.0
         return out
@@ -204,9 +209,62 @@ def test_warm_start_worse_on_the_whole_mission_is_not_used(truth, monkeypatch):
     # the stage, the whole mission from the stage's optimum (given up after its first evaluation,
     # which is above the configuration's objective), the whole mission from the configuration
     assert len(calls) == 3 and w.opt.converged
+    assert outs[1] == (w.objective_before, optimize.START_REJECTED, 1) and outs[2][0] is None, outs
     st = w.opt.stages[0]
     assert st["used"] is False and st["objective_whole_missions"] > w.objective_before
     assert np.all(np.abs(w.fitted / np.array([0.015, 0.03, 0.015, 0.03]) - 1) < 0.10), w.fitted
+
+
+class _QuadraticNLL:
+    """A stand-in for ``objectives.value_grad_fisher``: ``f(u) = c0 + (u - m)^T A (u - m) / 2``
+    with its exact gradient and Hessian as the Fisher information (scoring = Newton)."""
+
+    def __init__(self, A, m, c0=100.0):
+        self.A, self.m, self.c0, self.calls = np.asarray(A), np.asarray(m), c0, 0
+
+    def f(self, u):
+        d = np.asarray(u) - self.m
+        return self.c0 + 0.5 * d @ self.A @ d
+
+    def __call__(self, u, problem):
+        self.calls += 1
+        return self.f(u), self.A @ (np.asarray(u) - self.m), self.A
+
+
+@pytest.mark.parametrize("case", ["checked", "check_fails", "off", "nan_start"])
+def test_scoring_final_step_and_start_limit_rules(monkeypatch, case):
+    """Fisher scoring's rules on an exact quadratic: a start with a decrement below
+    FINAL_STEP_NATS ends after one derivative pass and one forward check; a check that does not
+    see the predicted decrease (here: the objective shifted up) goes on with damped steps and
+    converges by tol; final_step=0 never checks; a NaN start is rejected by start_limit."""
+    A = np.array([[4.0, 1.0], [1.0, 3.0]])
+    q = _QuadraticNLL(A, np.array([0.3, -0.2]))
+    monkeypatch.setattr(ob, "value_grad_fisher", q)
+    checks = []
+
+    def check(u):
+        checks.append(np.asarray(u))
+        return q.f(u) + (1.0 if case == "check_fails" else 0.0), {"at": np.asarray(u)}
+
+    u0 = q.m + np.array([0.05, 0.05])  # Newton decrement d^T A d / 2 = 0.011 nats
+    assert 0.5 * (u0 - q.m) @ A @ (u0 - q.m) < optimize.FINAL_STEP_NATS
+    if case == "nan_start":
+        q.c0 = np.nan
+        out = optimize._scoring_one(None, u0, 50, 1e-10, check=check, start_limit=1e3)
+        assert out[4] == optimize.START_REJECTED and q.calls == 1 and not checks
+        return
+    fs = 0.0 if case == "off" else optimize.FINAL_STEP_NATS
+    u, v, ok, it, msg, F, info = optimize._scoring_one(None, u0, 50, 1e-10, final_step=fs, check=check)
+    assert ok, msg
+    # the exact Newton step lands on the minimum; damped steps stop once the decrement < tol
+    np.testing.assert_allclose(u, q.m, atol=1e-12 if case == "checked" else 2e-5)
+    if case == "checked":
+        assert "final Newton step" in msg and q.calls == 1 and len(checks) == 1
+        assert info["at"] is checks[0] and v == pytest.approx(q.c0, abs=1e-12)
+    elif case == "check_fails":  # one check, then derivative passes to convergence by tol
+        assert len(checks) == 1 and q.calls >= 2 and info is None and "final" not in msg
+    else:
+        assert not checks and q.calls >= 2 and info is None
 
 
 def _quadratic(u, args):

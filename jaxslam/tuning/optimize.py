@@ -66,7 +66,7 @@ class OptResult:
     method: str
     restarts: list = dataclasses.field(default_factory=list)  # (initial x, fun, converged)
     stages: list = dataclasses.field(default_factory=list)  # earlier stages (warm start): dicts
-    fisher: Optional[np.ndarray] = None  # Fisher information at x (scoring: its last evaluation)
+    fisher: Optional[np.ndarray] = None  # Fisher information (scoring: at x, or before its final step)
     nis: Optional[dict] = None  # NIS summary at x when the driver computed it (scoring's final check)
 
 
@@ -300,7 +300,7 @@ def _best_of_starts(x0s: Sequence, run: Callable) -> OptResult:
         r = run(x0)
         seconds += r.seconds
         runs.append((np.asarray(x0, dtype=float), r.fun, r.converged))
-        if best is None or (np.isfinite(r.fun) and r.fun < best.fun):
+        if best is None or (np.isfinite(r.fun) and (r.fun < best.fun or not np.isfinite(best.fun))):
             best = r
     best.restarts = runs
     best.seconds = seconds
@@ -355,10 +355,10 @@ def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3,
                  start_limit: Optional[float] = None):
     """One Fisher-scoring run from ``u0`` on the (unscaled) ``problem``: see
     :func:`minimize_scoring`. Returns ``(u, f, converged, iterations, message, F, info)`` with
-    ``F`` the Fisher information of the last derivative evaluation and ``info`` what
+    ``F`` the Fisher information at ``u`` (or at the point before the final step) and ``info`` what
     ``check(u)`` returned with the objective when the final step was checked by it (else None).
     ``start_limit``: give up at once (message ``START_REJECTED``) when the objective at ``u0``
-    is above it."""
+    is above it (or not finite)."""
     from jaxslam.tuning.objectives import value_grad_fisher
 
     def evaluate(u):
@@ -376,10 +376,11 @@ def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3,
 
     u = np.asarray(u0, dtype=float)
     v, g, F = evaluate(u)
+    # NaN fails this too; the slack covers the rounding between the tangent and forward executables
+    if start_limit is not None and not v <= start_limit + 1e-12 * abs(start_limit):
+        return u, v, False, 0, START_REJECTED, F, None
     if not (np.isfinite(v) and np.all(np.isfinite(g)) and np.all(np.isfinite(F))):
         return u, v, False, 0, "the objective or its derivatives are not finite at the start", F, None
-    if start_limit is not None and not v <= start_limit:
-        return u, v, False, 0, START_REJECTED, F, None
     lam = lambda0
     for it in range(1, maxiter + 1):
         d_scale = np.maximum(np.diag(F), 1e-12 * max(float(np.max(np.diag(F))), 1e-300))
@@ -395,17 +396,24 @@ def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3,
             # 40-s test mission): from below 0.1 nats (0.45 standard errors from the optimum,
             # decrement = |distance|^2 / 2 in the Fisher metric) the step ends within ~0.05
             # standard errors of it, statistically the optimum, and is checked by the objective
-            # alone (a forward pass) instead of a derivative pass that would move it by less.
+            # alone (a forward pass) instead of a derivative pass that would move it by less. The
+            # check: the decrease equals the decrement to 10 % (on a quadratic model the distance
+            # left is |1 - decrease / decrement| of the distance before: this bounds it where the
+            # Fisher information is not the Hessian, e.g. a misspecified model); else the damped
+            # loop goes on, without further checks.
             d = -solve(F + floor, g)
             vn, info = check(u + d)
             vn = float(vn)
             _HISTORY.append(vn)
             log.info("evaluation %d (forward only, final step): objective %.9g", len(_HISTORY), vn)
-            if np.isfinite(vn) and vn <= v:
+            if np.isfinite(vn) and abs((v - vn) - decrement) <= 0.1 * decrement + 1e-12 * abs(v):
                 return u + d, vn, True, it, (
                     f"converged (final Newton step from a decrement of {decrement:.2g} nats, checked "
                     "by the objective: within ~0.05 standard errors of the optimum)"
                 ), F, info
+            log.info("final-step check failed (decrease %.3g nats for a decrement of %.3g): damped steps",
+                     v - vn, decrement)
+            check, lam = None, max(lam * 10.0, lambda0)
         while True:
             d = -solve(F + lam * np.diag(d_scale) + floor, g)
             vn, gn, Fn = evaluate(u + d)
@@ -439,9 +447,10 @@ def minimize_scoring(problem, x0s: Sequence, *, maxiter: int = 50, tol: float = 
     the Newton decrement ``g^T I^-1 g / 2`` (the NLL, in nats, a full step is expected to gain)
     is below ``tol``, or, once it is below ``final_step`` nats (the point within
     ``sqrt(2 final_step)`` standard errors of the optimum), after the full step if the objective
-    there (one forward pass, no derivatives: the costly evaluation saved) is not higher: that
-    step ends within ~0.05 standard errors of the optimum (its decrement contracts 100-1000-fold),
-    not necessarily within ``tol``; ``fisher`` is then the information before that step (the Laplace 1-sigma moves by
+    there (one forward pass, no derivatives: the costly evaluation saved) decreased by the
+    decrement to 10 %: that step ends within ~0.05 standard errors of the optimum (its decrement
+    contracts 100-1000-fold where the Fisher information is close to the Hessian), not
+    necessarily within ``tol``; a failed check goes on with damped steps; ``fisher`` is then the information before that step (the Laplace 1-sigma moves by
     ~1e-4 relative) and ``nis`` the NIS summary at ``x`` from that pass. ``final_step=0``: off.
     ``start_limit``: a start whose objective is above it is given up after its first evaluation
     (``message`` :data:`START_REJECTED`, ``history[0]`` its objective)."""
@@ -576,7 +585,8 @@ def fit(
     ``opt.stages`` records the earlier stages. When the last stage's result has a higher
     objective on the whole missions than the first start (a head too short to excite some
     parameter), the whole-mission scoring starts from the configuration instead (its first
-    evaluation from the warm start is the check; ``used: False`` in the stage). None or ``()``: off. Returns the fitted configuration, per-parameter initial / fitted /
+    evaluation from the warm start is the check, a derivative pass; ``used: False`` and
+    ``whole_mission_check_seconds`` in the stage). None or ``()``: off. Returns the fitted configuration, per-parameter initial / fitted /
     1-sigma (1-sigma from the NLL's Hessian, also when the objective is ``"nis"``), objective and
     NIS statistics before and after."""
     from jaxslam.tuning import objectives as ob
@@ -601,7 +611,7 @@ def fit(
             log.info("warm start on the first %.0f s: %d evaluations, %.1f s (%s)", h, st.n_eval, st.seconds, st.message)
             stages.append({"stage": f"first {h:g} s of each mission", "evaluations": st.n_eval,
                            "iterations": st.n_iter, "converged": st.converged, "objective": st.fun,
-                           "seconds": st.seconds, "restarts": len(st.restarts)})
+                           "seconds": st.seconds, "restarts": len(st.restarts), "message": st.message})
             x0s = [st.x]
         # a head that does not excite some parameter may mislead: the whole missions' scoring from
         # the warm start gives up after its first evaluation if the objective there is above the
@@ -611,6 +621,8 @@ def fit(
         if stages:
             stages[-1]["objective_whole_missions"] = opt.history[0]
             if opt.message == START_REJECTED:
+                # the check cost one derivative pass on the whole missions: recorded with the stage
+                stages[-1]["whole_mission_check_seconds"] = opt.seconds
                 log.warning("the warm start is worse on the whole missions (%.6g > %.6g): starting from "
                             "the configuration instead", opt.history[0], f_before)
                 stages[-1]["used"] = False
@@ -637,7 +649,8 @@ def fit(
     sigma = np.full(ts.size, np.nan)
     if uncertainty:
         nll_problem = problem if objective == "nll" else dataclasses.replace(problem, kind="nll")
-        # the scoring's last evaluation is at u: its Fisher information, not another filter pass
+        # the scoring's last derivative evaluation (at u, or one final step before it: the
+        # information differs by ~1e-4 relative there): its Fisher information, no filter pass
         un = unc.laplace(nll_problem, u, fisher_matrix=opt.fisher if objective == "nll" else None)
         sigma = un.sigma
     phys = {k: np.asarray(v) for k, v in ts.physical(jnp.asarray(u)).items()}

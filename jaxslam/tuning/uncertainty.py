@@ -101,8 +101,8 @@ def laplace(
     from one forward-mode pass, or ``"hessian"`` the exact Hessian of the NLL (forward over
     forward; several times the compile time). At the optimum of a well-specified model the two
     agree asymptotically; the Fisher information is never indefinite. ``fisher_matrix``: that
-    Fisher information at ``u`` when the caller has it (``OptResult.fisher`` of Fisher scoring,
-    whose last evaluation is at its optimum): no filter pass then."""
+    Fisher information at ``u`` when the caller has it (``OptResult.fisher`` of Fisher scoring:
+    at its optimum, or one final Newton step before it, ~1e-4 relative away): no filter pass then."""
     if curvature not in CURVATURES:
         raise ValueError(f"unknown curvature {curvature!r}: choose one of {CURVATURES}")
     ts = problem.tunable
