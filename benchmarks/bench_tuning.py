@@ -94,7 +94,7 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
     # compile the unscaled problem's pass first (scale is static): the scoring time is then
     # after compilation
     jax.block_until_ready(ob.value_grad_fisher(u0, dataclasses.replace(pb, scale=1.0)))
-    optimize.nis_summary(dataclasses.replace(pb, scale=1.0), u0)  # the forward pass of its final check
+    optimize.nis_summary(pb, u0)  # the forward pass of its final check (unscaled inside)
     sc_r = optimize.minimize_scoring(pb, [u0], tol=1e-6)
     # the whole `jaxslam tune` fit: objective and NIS before / after, scoring (warm-started on the
     # first 120 s / 600 s of longer missions), Laplace 1-sigma; the first call compiles

@@ -385,23 +385,18 @@ def _scoring_one(problem, u0, maxiter: int, tol: float, lambda0: float = 1e-3,
     for it in range(1, maxiter + 1):
         d_scale = np.maximum(np.diag(F), 1e-12 * max(float(np.max(np.diag(F))), 1e-300))
         floor = np.diag(1e-12 * d_scale)
-        decrement = 0.5 * float(g @ solve(F + floor, g))  # expected NLL decrease of a full step
+        newton = solve(F + floor, g)  # the full (undamped) step is -newton
+        decrement = 0.5 * float(g @ newton)  # expected NLL decrease of a full step
         log.info("scoring iteration %d: Newton decrement %.3g nats", it, decrement)
         if decrement < tol:
             return u, v, True, it - 1, "converged", F, None
         if check is not None and decrement < final_step:
-            # Close to the optimum a full step contracts the decrement 100-1000-fold (Newton's
-            # method with the Fisher information for the Hessian; measured 0.73 -> 6e-4,
-            # 12.8 -> 0.014, 23 -> 0.0095 nats on bench_tuning's missions, < 0.1 -> 5e-5 on the
-            # 40-s test mission): from below 0.1 nats (0.45 standard errors from the optimum,
-            # decrement = |distance|^2 / 2 in the Fisher metric) the step ends within ~0.05
-            # standard errors of it, statistically the optimum, and is checked by the objective
-            # alone (a forward pass) instead of a derivative pass that would move it by less. The
-            # check: the decrease equals the decrement to 10 % (on a quadratic model the distance
-            # left is |1 - decrease / decrement| of the distance before: this bounds it where the
-            # Fisher information is not the Hessian, e.g. a misspecified model); else the damped
-            # loop goes on, without further checks.
-            d = -solve(F + floor, g)
+            # the final step (minimize_scoring's docstring): near the optimum a full step
+            # contracts the decrement 100-1000-fold (measured 0.73 -> 6e-4, 12.8 -> 0.014,
+            # 23 -> 0.0095 nats on bench_tuning's missions); on a quadratic model the distance
+            # left is |1 - decrease / decrement| of the one before, so the 10 % test bounds it
+            # where the Fisher information is not the Hessian (a misspecified model)
+            d = -newton
             vn, info = check(u + d)
             vn = float(vn)
             _HISTORY.append(vn)
@@ -450,8 +445,9 @@ def minimize_scoring(problem, x0s: Sequence, *, maxiter: int = 50, tol: float = 
     there (one forward pass, no derivatives: the costly evaluation saved) decreased by the
     decrement to 10 %: that step ends within ~0.05 standard errors of the optimum (its decrement
     contracts 100-1000-fold where the Fisher information is close to the Hessian), not
-    necessarily within ``tol``; a failed check goes on with damped steps; ``fisher`` is then the information before that step (the Laplace 1-sigma moves by
-    ~1e-4 relative) and ``nis`` the NIS summary at ``x`` from that pass. ``final_step=0``: off.
+    necessarily within ``tol``; ``fisher`` is then the information before that step (the
+    Laplace 1-sigma moves by ~1e-4 relative) and ``nis`` the NIS summary at ``x`` from that
+    pass. A failed check goes on with damped steps, without further checks. ``final_step=0``: off.
     ``start_limit``: a start whose objective is above it is given up after its first evaluation
     (``message`` :data:`START_REJECTED`, ``history[0]`` its objective)."""
     if problem.kind != "nll":
