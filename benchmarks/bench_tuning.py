@@ -14,7 +14,10 @@ evaluations, final objective of each, and the ratios; and the whole ``jaxslam tu
 missions longer than twice those, Laplace 1-sigma), warm, with its first-call time. BFGS is skipped on missions over 10 minutes unless ``--bfgs``. The gradient is forward mode (one tangent per
 parameter, with the Fisher information from the same pass); the full run also times reverse mode
 through the checkpointed scan for comparison. Nelder-Mead is run on the shortest
-mission only in full mode (on 1 h it would take hours); the ratio is stated for that mission.
+mission only in full mode (on 1 h it would take hours); the ratio is stated for that mission,
+against the cold scoring (``NM/scoring``) and against the whole ``jaxslam tune`` fit (``NM/fit``);
+on missions long enough for the fit's warm start, Nelder-Mead is also run with the same warm start
+(first 120 s, then 600 s, then the whole mission: ``staged NM/fit``), the fair comparison.
 """
 
 from __future__ import annotations
@@ -69,6 +72,22 @@ def _reverse_vg(u, pb):
 def _fit(log, cfg):
     """``jaxslam tune``'s fit (Fisher scoring, warm start on long missions, Laplace 1-sigma)."""
     return optimize.fit([log], cfg, KEYS, filter_type="eskf", objective="nll")
+
+
+def _staged_nelder_mead(log, cfg, ts, u0, maxfev: int) -> dict:
+    """Nelder-Mead on the first 120 s and 600 s (those shorter than half the mission), each from
+    the previous optimum, then the whole mission: the coarse-to-fine warm start of ``optimize.fit``
+    given to the derivative-free baseline. Seconds exclude compilation (each head's forward pass
+    is compiled before its clock starts)."""
+    u, seconds, evals, ok = jnp.asarray(u0), 0.0, 0, True
+    heads = [h for h in (120.0, 600.0) if 2.0 * h < log.duration_s]
+    for h in heads + [None]:
+        lg = log if h is None else log.head(h)
+        pb = ob.scaled(ob.make_problem([lg], cfg, ts, "eskf"))
+        jax.block_until_ready(ob.objective_jit(u, pb))  # compile outside the clock
+        r = optimize.minimize(ob.objective, u, pb, "nelder-mead", tol=1e-6, maxiter=maxfev // 2)
+        u, seconds, evals, ok = jnp.asarray(r.x), seconds + r.seconds, evals + r.n_eval, ok and r.converged
+    return {"seconds": seconds, "evals": evals, "fun": r.fun, "converged": ok}
 
 
 def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = True, bfgs: bool = True) -> dict:
@@ -139,7 +158,14 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
             nm_s=nm.seconds, nm_evals=nm.n_eval, nm_fun=nm.fun, nm_converged=nm.converged,
             nm_over_bfgs_seconds=nm.seconds / r.seconds, nm_over_bfgs_evals=nm.n_eval / r.n_eval,
             nm_over_scoring_seconds=nm.seconds / sc_r.seconds,
+            # the tuning as `jaxslam tune` runs it (fit: warm-started scoring, NIS before / after,
+            # Laplace 1-sigma) against Nelder-Mead alone
+            nm_over_fit_seconds=nm.seconds / fr.seconds,
         )
+        if fr.opt.stages:  # Nelder-Mead given the same warm start as the fit (fairer to it)
+            nst = _staged_nelder_mead(log, cfg, ts, u0, nm_maxfev)
+            rec.update(nm_staged_s=nst["seconds"], nm_staged_evals=nst["evals"], nm_staged_fun=nst["fun"],
+                       nm_staged_converged=nst["converged"], nm_staged_over_fit_seconds=nst["seconds"] / fr.seconds)
     rec.update(machine_info())
     emit(rec)
     return rec
@@ -167,7 +193,9 @@ def main(argv=None) -> None:
             ("scoring_s", "scoring s"), ("scoring_evals", "scoring evals"), ("bfgs_over_scoring_seconds", "BFGS/scoring s"),
             ("nm_s", "NM s"), ("nm_evals", "NM evals"), ("nm_over_bfgs_seconds", "NM/BFGS s"),
             ("nm_over_scoring_seconds", "NM/scoring s"), ("fit_s", "fit s"), ("fit_evals", "fit evals"),
-            ("fit_warm_start_evals", "warm-start evals"),
+            ("fit_warm_start_evals", "warm-start evals"), ("nm_over_fit_seconds", "NM/fit s"),
+            ("nm_staged_s", "staged NM s"), ("nm_staged_evals", "staged NM evals"),
+            ("nm_staged_over_fit_seconds", "staged NM/fit s"),
         ],
         title="tuning: gradient-based (Fisher scoring, optimistix BFGS) vs derivative-free (scipy Nelder-Mead)",
     )

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.stats import chi2
 
-from jaxslam import geodesy
+from jaxslam import geodesy, runtime
 from jaxslam.config import Config
 from jaxslam.filters import nav
 from jaxslam.filters.eskf import FilterState, PendingCov
@@ -310,13 +310,18 @@ def _run_chunk(core, params, fs0, arrays):
     return nav.run(core, params, fs0, arrays, checkpoint=False)
 
 
-@jax.jit
-def _run_epochs_chunk(core, params, fs0, layout):
+def _epochs_chunk(core, params, fs0, layout):
     from jaxslam.filters import nav_epochs
 
     # per-epoch diagnostics (the one update slot of each epoch, ``layout.diag_slot``): the
     # dense (B, K) slot arrays would be ~0.2 GB per hour for the attempted updates read here
     return nav_epochs.run_epochs(params, fs0, layout, core=core, slot_diag=False)
+
+
+_run_epochs_chunk = jax.jit(_epochs_chunk)
+# the UKF-M's sigma-point products without XLA:CPU's YNNPACK fusions (`runtime.NO_YNN_FUSIONS`):
+# interleaved in one process, 300 s mission, run_filter 0.415 -> 0.337 s (ESKF: 0.171 / 0.175)
+_run_epochs_chunk_ukfm = jax.jit(_epochs_chunk, compiler_options=runtime.NO_YNN_FUSIONS)
 
 
 def uses_epoch_engine(cfg: Config, core: nav.FilterCore) -> bool:
@@ -355,7 +360,8 @@ def _epoch_runner(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams
     def run(fs, chunk):
         """-> (RunOutput with per-epoch ``diag``, flat slot ``b * K + k`` of each epoch's update)."""
         lay = nav_epochs.build_epoch_layout(_pad_blocks(chunk, C), **kw, **shape)
-        return _run_epochs_chunk(core, params, fs, lay), np.asarray(lay.diag_slot)
+        engine = _run_epochs_chunk_ukfm if core.name == "ukfm" else _run_epochs_chunk
+        return engine(core, params, fs, lay), np.asarray(lay.diag_slot)
 
     return run
 

@@ -34,9 +34,18 @@ import dataclasses
 import os
 import threading
 
-__all__ = ["install", "status", "ENV_VAR"]
+__all__ = ["install", "status", "ENV_VAR", "NO_YNN_FUSIONS"]
 
 ENV_VAR = "JAXSLAM_XLA_CPU_POOL"
+
+# Compile option (``jax.jit(..., compiler_options=NO_YNN_FUSIONS)``) for the executables whose
+# small batched products XLA:CPU (jaxlib 0.10.2) would hand to its YNNPACK fusions, several times
+# slower per call than its own loop fusions at these shapes: the tuning's forward-mode passes
+# (the tangent copies of the 15x15 algebra: 1.9-2.1x faster without) and the preintegrated
+# UKF-M's epoch engine (sigma points: ~20 % faster). Not process-wide: the ESKF's forward
+# objective is ~10 % slower without them (interleaved in one process, 120-600 s missions,
+# 2026-12-21) and its `run_filter` the same either way; the smoothers are within noise.
+NO_YNN_FUSIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 _state = {"installed": False, "reason": "not installed", "pinned_init": False}
 _lock = threading.Lock()

@@ -299,7 +299,11 @@ def test_run_filter_engines_agree(filter_type):
     tol = TOL[filter_type]
     _close = functools.partial(_close_tol, tol=tol)
     sols = {}
-    pipeline._run_epochs_chunk.clear_cache()
+    # the UKF-M's engine is compiled without YNNPACK fusions (runtime.NO_YNN_FUSIONS), the ESKF's not
+    engine_fn = pipeline._run_epochs_chunk_ukfm if filter_type == "ukfm" else pipeline._run_epochs_chunk
+    other_fn = pipeline._run_epochs_chunk if filter_type == "ukfm" else pipeline._run_epochs_chunk_ukfm
+    engine_fn.clear_cache()
+    other_fn.clear_cache()
     for engine in ("epochs", "slots"):
         cfg = dataclasses.replace(base, filter=dataclasses.replace(base.filter, **{key: engine}))
         sols[engine] = pipeline.run_filter(log, cfg, filter_type=filter_type, progress=False, chunk_blocks=64)
@@ -308,7 +312,7 @@ def test_run_filter_engines_agree(filter_type):
     assert a.stamp_ns.size % 64 != 1  # the last chunk is short
     # every chunk, the short last one included, runs one compiled shape (epochs per chunk: the
     # mission's largest, rounded up to EPOCH_MULTIPLE; a power of two per chunk compiled twice)
-    assert pipeline._run_epochs_chunk._cache_size() == 1
+    assert engine_fn._cache_size() == 1 and other_fn._cache_size() == 0
     np.testing.assert_array_equal(a.stamp_ns, b.stamp_ns)
     for name in ("p_ned", "v_ned", "q_ned_frd", "accel_bias", "gyro_bias", "P"):
         _close(getattr(a, name), getattr(b, name), name)

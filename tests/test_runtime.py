@@ -13,6 +13,7 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
 HANG_S = 25.0  # the reproducer needs ~3 s with the guard; hung runs are killed after this
@@ -94,3 +95,24 @@ def test_install_is_idempotent_and_reports():
     assert set(st) == {"installed", "reason", "pinned_init"}
     if st["installed"]:
         assert st["reason"] == "installed"
+
+
+def test_no_ynn_fusions_option_keeps_batched_products_out_of_ynnpack():
+    """``runtime.NO_YNN_FUSIONS`` as a jit compile option: a vmapped 15x15 product compiles to
+    XLA's own fusions (no ``__ynn_fusion``), the same value; the control without it shows this
+    jaxlib does fuse it into YNNPACK (if that fails, jaxlib changed and the option may go)."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxslam.runtime as rt
+
+    def f(a, b):
+        return jnp.einsum("kij,kjl->kil", a, b) + 1.0
+
+    a = jnp.ones((64, 15, 15)) * 0.5
+    b = jnp.ones((64, 15, 15)) * 2.0
+    plain = jax.jit(f).lower(a, b).compile()
+    off = jax.jit(f, compiler_options=rt.NO_YNN_FUSIONS).lower(a, b).compile()
+    assert off.as_text().count('"kind":"__ynn_fusion"') == 0
+    assert plain.as_text().count('"kind":"__ynn_fusion"') > 0
+    np.testing.assert_array_equal(np.asarray(off(a, b)), np.full((64, 15, 15), 16.0))

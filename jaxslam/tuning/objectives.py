@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from jaxslam import pipeline
+from jaxslam import pipeline, runtime
 from jaxslam.config import Config
 from jaxslam.filters import nav, nav_epochs
 from jaxslam.filters.eskf import FilterState
@@ -316,12 +316,10 @@ def _value_grad_fisher(u: Float[Array, " n"], problem: Problem):
     return s * val, s * dval, s * fisher
 
 
-# XLA:CPU (jaxlib 0.10.2) hands the tangent pass's small batched products (the n tangent copies of
-# the 15x15 covariance algebra) to its YNNPACK fusions, ~7x slower per call than its own loop
-# fusions for these shapes: without them the pass is 1.9-2.1x faster (300-600 s missions, 4
-# parameters, same results to 6e-14), while the forward filter is unaffected (measured
-# 2026-12-21). A compile option of these executables only.
-_TANGENT_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+# the tangent pass's small batched products (n tangent copies of the 15x15 covariance algebra)
+# kept out of XLA:CPU's YNNPACK fusions: 1.9-2.1x faster (300-600 s missions, 4 parameters, same
+# results to 6e-14); see `jaxslam.runtime.NO_YNN_FUSIONS`
+_TANGENT_COMPILER_OPTIONS = runtime.NO_YNN_FUSIONS
 
 value_grad_fisher = eqx.filter_jit(_value_grad_fisher, compiler_options=_TANGENT_COMPILER_OPTIONS)
 
