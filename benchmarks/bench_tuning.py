@@ -8,7 +8,7 @@ with a derivative-free optimiser (scipy Nelder-Mead on the same objective) in th
 Problem: the four GNSS sigmas (two antennas, horizontal / vertical) started 3-10x off, ESKF,
 innovation NLL (scaled by the measurement count). Gradient-based: optimistix BFGS and Fisher
 scoring (the default of ``jaxslam tune`` for the NLL). Baseline: scipy Nelder-Mead (adaptive)
-from the same start on the same jitted objective, to the same objective tolerance. Reported: wall seconds (best of 3 for forward / gradient, after compile),
+from the same start on the same jitted objective, with the same ``tol`` (see below). Reported: wall seconds (best of 3 for forward / gradient, after compile),
 evaluations, final objective of each, and the ratios; and the whole ``jaxslam tune`` fit
 (``optimize.fit``: NIS before / after, Fisher scoring warm-started on the first 120 s and 600 s of
 missions longer than twice those, Laplace 1-sigma), warm, with its first-call time. BFGS is skipped on missions over 10 minutes unless ``--bfgs``. The gradient is forward mode (one tangent per
@@ -17,7 +17,9 @@ through the checkpointed scan for comparison. Nelder-Mead is run on the shortest
 mission only in full mode (on 1 h it would take hours); the ratio is stated for that mission,
 against the cold scoring (``NM/scoring``) and against the whole ``jaxslam tune`` fit (``NM/fit``);
 on missions long enough for the fit's warm start, Nelder-Mead is also run with the same warm start
-(first 120 s, then 600 s, then the whole mission: ``staged NM/fit``), the fair comparison.
+(on 10 min: the first 120 s, then the whole mission; ``staged NM/fit``), the fair comparison.
+"Same tolerance": ``tol=1e-6`` in each driver's own test (Nelder-Mead's ``xatol`` / ``fatol``,
+scoring's Newton decrement with its final-step check).
 """
 
 from __future__ import annotations
@@ -75,12 +77,14 @@ def _fit(log, cfg):
 
 
 def _staged_nelder_mead(log, cfg, ts, u0, maxfev: int) -> dict:
-    """Nelder-Mead on the first 120 s and 600 s (those shorter than half the mission), each from
-    the previous optimum, then the whole mission: the coarse-to-fine warm start of ``optimize.fit``
-    given to the derivative-free baseline. Seconds exclude compilation (each head's forward pass
-    is compiled before its clock starts)."""
+    """Nelder-Mead on the heads of ``optimize.fit``'s warm start (``WARM_START_S`` shorter than
+    half the mission: the first 120 s on the 10-min mission), each from the previous optimum,
+    then the whole mission: the fit's coarse-to-fine start given to the derivative-free baseline.
+    Not mirrored: fit's fallback to the configuration when the warm start is worse on the whole
+    mission (``START_REJECTED``; it does not happen on this problem). Seconds exclude
+    compilation (each head's forward pass is compiled before its clock starts)."""
     u, seconds, evals, ok = jnp.asarray(u0), 0.0, 0, True
-    heads = [h for h in (120.0, 600.0) if 2.0 * h < log.duration_s]
+    heads = [h for h in optimize.WARM_START_S if 2.0 * h < log.duration_s]
     for h in heads + [None]:
         lg = log if h is None else log.head(h)
         pb = ob.scaled(ob.make_problem([lg], cfg, ts, "eskf"))

@@ -40,9 +40,12 @@ ENV_VAR = "JAXSLAM_XLA_CPU_POOL"
 
 # Compile option (``jax.jit(..., compiler_options=NO_YNN_FUSIONS)``) for the executables whose
 # small batched products XLA:CPU (jaxlib 0.10.2) would hand to its YNNPACK fusions, several times
-# slower per call than its own loop fusions at these shapes: the tuning's forward-mode passes
-# (the tangent copies of the 15x15 algebra: 1.9-2.1x faster without) and the preintegrated
-# UKF-M's epoch engine (sigma points: ~20 % faster). Not process-wide: the ESKF's forward
+# slower per call than its own loop fusions at these shapes: the tuning's gradient + Fisher and
+# Hessian passes (`objectives.value_grad_fisher`, `observed_hessian`: the tangent copies of the
+# 15x15 algebra, 1.9-2.1x faster without) and `run_filter`'s engine for the preintegrated UKF-M
+# (`pipeline._run_epochs_chunk_ukfm`, sigma points: ~20 % faster). Not applied to the gradient
+# the quasi-Newton drivers compile inside their own jit, nor to the tuning's forward passes.
+# Not process-wide: the ESKF's forward
 # objective is ~10 % slower without them (interleaved in one process, 120-600 s missions,
 # 2026-12-21) and its `run_filter` the same either way; the smoothers are within noise.
 NO_YNN_FUSIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}

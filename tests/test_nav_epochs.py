@@ -280,7 +280,7 @@ def test_layout_rejects_non_deferred_and_mode_mismatch(scenario):
 
 
 @pytest.mark.parametrize("filter_type", ["eskf", "ukfm"])
-def test_run_filter_engines_agree(filter_type):
+def test_run_filter_engines_agree(filter_type, monkeypatch):
     """``pipeline.run_filter`` with ``filter.eskf_engine`` (ESKF) or ``filter.ukfm_engine``
     (UKF-M with ``ukfm_propagation: preintegrated``) "epochs" (the default) and "slots" on a
     40 s mission with a GNSS dropout, in several chunks (so the carried state, the per-chunk
@@ -304,6 +304,9 @@ def test_run_filter_engines_agree(filter_type):
     other_fn = pipeline._run_epochs_chunk if filter_type == "ukfm" else pipeline._run_epochs_chunk_ukfm
     engine_fn.clear_cache()
     other_fn.clear_cache()
+    seen = []
+    if filter_type == "ukfm":  # keep the engine's arguments to compile it again below
+        monkeypatch.setattr(pipeline, "_run_epochs_chunk_ukfm", lambda *a: seen.append(a) or engine_fn(*a))
     for engine in ("epochs", "slots"):
         cfg = dataclasses.replace(base, filter=dataclasses.replace(base.filter, **{key: engine}))
         sols[engine] = pipeline.run_filter(log, cfg, filter_type=filter_type, progress=False, chunk_blocks=64)
@@ -313,6 +316,9 @@ def test_run_filter_engines_agree(filter_type):
     # every chunk, the short last one included, runs one compiled shape (epochs per chunk: the
     # mission's largest, rounded up to EPOCH_MULTIPLE; a power of two per chunk compiled twice)
     assert engine_fn._cache_size() == 1 and other_fn._cache_size() == 0
+    if filter_type == "ukfm":  # compiled without YNNPACK fusions; the ESKF's jit would have some
+        n_ynn = [f.lower(*seen[0]).compile().as_text().count('"kind":"__ynn_fusion"') for f in (engine_fn, other_fn)]
+        assert n_ynn[0] == 0 and n_ynn[1] > 0, n_ynn
     np.testing.assert_array_equal(a.stamp_ns, b.stamp_ns)
     for name in ("p_ned", "v_ned", "q_ned_frd", "accel_bias", "gyro_bias", "P"):
         _close(getattr(a, name), getattr(b, name), name)

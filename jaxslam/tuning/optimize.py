@@ -346,6 +346,7 @@ def minimize_least_squares(
     return _best_of_starts(x0s, run)
 
 
+WARM_START_S = (120.0, 600.0)  # fit's default coarse-to-fine heads (seconds), see fit()
 FINAL_STEP_NATS = 0.1  # scoring: below this Newton decrement, the last step is checked by a forward pass only
 START_REJECTED = "the objective at the start is above start_limit"
 
@@ -566,7 +567,7 @@ def fit(
     maxiter: int = 200,
     tol: float = 1e-6,
     uncertainty: bool = True,
-    warm_start_s: Union[float, Sequence[float], None] = (120.0, 600.0),
+    warm_start_s: Union[float, Sequence[float], None] = WARM_START_S,
 ) -> TuningResult:
     """Fit the configuration keys ``keys`` (and ``extra_blocks``) to ``logs``.
 
