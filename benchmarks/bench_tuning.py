@@ -76,20 +76,20 @@ def _fit(log, cfg):
     return optimize.fit([log], cfg, KEYS, filter_type="eskf", objective="nll")
 
 
-def _staged_nelder_mead(log, cfg, ts, u0, maxfev: int) -> dict:
+def _staged_nelder_mead(log, cfg, ts, u0, pb, maxfev: int) -> dict:
     """Nelder-Mead on the heads of ``optimize.fit``'s warm start (``WARM_START_S`` shorter than
     half the mission: the first 120 s on the 10-min mission), each from the previous optimum,
     then the whole mission: the fit's coarse-to-fine start given to the derivative-free baseline.
     Not mirrored: fit's fallback to the configuration when the warm start is worse on the whole
     mission (``START_REJECTED``; it does not happen on this problem). Seconds exclude
-    compilation (each head's forward pass is compiled before its clock starts)."""
+    compilation (each head's forward pass is compiled before its clock starts). ``pb``: the
+    whole mission's scaled problem (the last stage)."""
     u, seconds, evals, ok = jnp.asarray(u0), 0.0, 0, True
     heads = [h for h in optimize.WARM_START_S if 2.0 * h < log.duration_s]
     for h in heads + [None]:
-        lg = log if h is None else log.head(h)
-        pb = ob.scaled(ob.make_problem([lg], cfg, ts, "eskf"))
-        jax.block_until_ready(ob.objective_jit(u, pb))  # compile outside the clock
-        r = optimize.minimize(ob.objective, u, pb, "nelder-mead", tol=1e-6, maxiter=maxfev // 2)
+        p = pb if h is None else ob.scaled(ob.make_problem([log.head(h)], cfg, ts, "eskf"))
+        jax.block_until_ready(ob.objective_jit(u, p))  # compile outside the clock
+        r = optimize.minimize(ob.objective, u, p, "nelder-mead", tol=1e-6, maxiter=maxfev // 2)
         u, seconds, evals, ok = jnp.asarray(r.x), seconds + r.seconds, evals + r.n_eval, ok and r.converged
     return {"seconds": seconds, "evals": evals, "fun": r.fun, "converged": ok}
 
@@ -167,7 +167,7 @@ def bench(duration_s: float, nelder_mead: bool, nm_maxfev: int, reverse: bool = 
             nm_over_fit_seconds=nm.seconds / fr.seconds,
         )
         if fr.opt.stages:  # Nelder-Mead given the same warm start as the fit (fairer to it)
-            nst = _staged_nelder_mead(log, cfg, ts, u0, nm_maxfev)
+            nst = _staged_nelder_mead(log, cfg, ts, u0, pb, nm_maxfev)
             rec.update(nm_staged_s=nst["seconds"], nm_staged_evals=nst["evals"], nm_staged_fun=nst["fun"],
                        nm_staged_converged=nst["converged"], nm_staged_over_fit_seconds=nst["seconds"] / fr.seconds)
     rec.update(machine_info())

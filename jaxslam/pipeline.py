@@ -356,11 +356,11 @@ def _epoch_runner(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams
                      n_epochs=max(shape["n_epochs"], int(lay.dt.shape[0])))
         del lay
     shape["n_epochs"] = -(-shape["n_epochs"] // EPOCH_MULTIPLE) * EPOCH_MULTIPLE
+    engine = _run_epochs_chunk_ukfm if core.name == "ukfm" else _run_epochs_chunk
 
     def run(fs, chunk):
         """-> (RunOutput with per-epoch ``diag``, flat slot ``b * K + k`` of each epoch's update)."""
         lay = nav_epochs.build_epoch_layout(_pad_blocks(chunk, C), **kw, **shape)
-        engine = _run_epochs_chunk_ukfm if core.name == "ukfm" else _run_epochs_chunk
         return engine(core, params, fs, lay), np.asarray(lay.diag_slot)
 
     return run

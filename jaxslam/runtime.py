@@ -45,9 +45,9 @@ ENV_VAR = "JAXSLAM_XLA_CPU_POOL"
 # 15x15 algebra, 1.9-2.1x faster without) and `run_filter`'s engine for the preintegrated UKF-M
 # (`pipeline._run_epochs_chunk_ukfm`, sigma points: ~20 % faster). Not applied to the gradient
 # the quasi-Newton drivers compile inside their own jit, nor to the tuning's forward passes.
-# Not process-wide: the ESKF's forward
-# objective is ~10 % slower without them (interleaved in one process, 120-600 s missions,
-# 2026-12-21) and its `run_filter` the same either way; the smoothers are within noise.
+# Not process-wide: the ESKF's forward objective is ~10 % slower without them (interleaved in
+# one process, 120-600 s missions, 2026-12-21) and its `run_filter` the same either way; the
+# smoothers are within noise.
 NO_YNN_FUSIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 _state = {"installed": False, "reason": "not installed", "pinned_init": False}

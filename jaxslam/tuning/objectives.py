@@ -319,9 +319,7 @@ def _value_grad_fisher(u: Float[Array, " n"], problem: Problem):
 # the tangent pass's small batched products (n tangent copies of the 15x15 covariance algebra)
 # kept out of XLA:CPU's YNNPACK fusions: 1.9-2.1x faster (300-600 s missions, 4 parameters, same
 # results to 6e-14); see `jaxslam.runtime.NO_YNN_FUSIONS`
-_TANGENT_COMPILER_OPTIONS = runtime.NO_YNN_FUSIONS
-
-value_grad_fisher = eqx.filter_jit(_value_grad_fisher, compiler_options=_TANGENT_COMPILER_OPTIONS)
+value_grad_fisher = eqx.filter_jit(_value_grad_fisher, compiler_options=runtime.NO_YNN_FUSIONS)
 
 
 def _value_and_grad_fwd(u, problem):
@@ -363,7 +361,7 @@ def _observed_hessian(u, problem):
     return jax.jacfwd(lambda v: _value_and_grad_fwd(v, problem)[1])(u)
 
 
-observed_hessian = eqx.filter_jit(_observed_hessian, compiler_options=_TANGENT_COMPILER_OPTIONS)
+observed_hessian = eqx.filter_jit(_observed_hessian, compiler_options=runtime.NO_YNN_FUSIONS)
 
 
 def n_measurements(problem: Problem) -> int:
