@@ -132,32 +132,34 @@ def surveys():
 
 
 def _check_mounting(values, sigma, observable, tol_sigma=3.0):
-    """Lever arm within 5 cm, pitch and yaw within 0.2 deg, all within 3 sigma; the roll (from the
-    beam pattern, the vehicle rolls 2 deg) within 3 sigma, which the seabed texture holds at about
-    0.8 deg on these two small surveys (test_roll_from_beam_pattern)."""
+    """Lever arm within 5 cm, pitch, yaw and roll within 0.2 deg, all within 3 sigma. The roll
+    comes from the intensities: on these surveys the outer lines' swaths overlap (lines 20 m apart,
+    24 m range), so cells seen by starboard on one line and port on another make the roll
+    observable to ~0.15 deg (roll_from_overlap) where the beam-pattern ratio alone gave ~1 deg."""
     truth = dict(zip(C.MOUNTING_NAMES, np.concatenate([TRUE.lever_arm_frd, TRUE.rpy_rad])))
     assert {k for k, v in observable.items() if v} == {"lever_x", "lever_y", "lever_z", "roll", "pitch", "yaw"}
-    for k in ("lever_x", "lever_y", "lever_z", "pitch", "yaw"):
+    for k in ("lever_x", "lever_y", "lever_z", "roll", "pitch", "yaw"):
         err = values[k] - truth[k]
         assert abs(err) < (0.05 if k.startswith("lever") else np.radians(0.2)), (k, err)
         assert abs(err) < tol_sigma * sigma[k] + 0.005, (k, err, sigma[k])  # + 5 mm / 0.3 deg for model error
-    assert np.radians(0.1) < sigma["roll"] < np.radians(1.0)
-    assert abs(values["roll"] - truth["roll"]) < tol_sigma * sigma["roll"], (np.degrees(values["roll"]), np.degrees(sigma["roll"]))
+    assert np.radians(0.03) < sigma["roll"] < np.radians(0.3)
 
 
 def test_mounting_recovered_from_detections(surveys):
-    """Lever arm within 5 cm and pitch / yaw within 0.2 deg from a zero initial mounting (off by
-    0.3-0.4 m and 1.5-2 deg), with associations and ranges found in the data; roll from the beam
-    pattern within its 3 sigma (0.8 deg here: the 0.2 deg of the issue is not reached on surveys
-    this small)."""
+    """Lever arm within 5 cm and pitch / yaw / roll within 0.2 deg from a zero initial mounting (off
+    by 0.3-0.4 m and 1-2 deg), with associations, ranges and intensities found in the data."""
     out = C.calibrate_surveys([(s.pings, s.truth.poses) for s in surveys], surveys[0].truth.seabed.bathymetry, SonarMounting(), radius_m=RAD)
     assert out["result"] == "converged"
     _check_mounting(out["values"], out["sigma"], out["observable"])
-    # the roll comes from the beam pattern (the ranges cannot see it): value and sigma are its
-    rb = out["roll_from_beam_pattern"]
-    assert rb["observable"] and len(rb["per_survey"]) == 2
-    assert out["values"]["roll"] == pytest.approx(rb["roll"], abs=np.radians(0.01))
-    assert out["sigma"]["roll"] == pytest.approx(rb["sigma"], rel=0.05)
+    # the roll comes from the intensities (the ranges cannot see it): value and sigma are theirs,
+    # the overlap estimate's with the two beam-pattern ones (about 1 deg each) barely weighing
+    ri = out["roll_from_intensity"]
+    assert ri["observable"] and ri["method"] == "overlap+beam_pattern"
+    assert ri["overlap"]["observable"] and ri["overlap"]["n_cells"] > 500 and len(ri["beam_pattern"]) == 2
+    assert out["values"]["roll"] == pytest.approx(ri["roll"], abs=np.radians(0.01))
+    assert out["sigma"]["roll"] == pytest.approx(ri["sigma"], rel=0.05)
+    assert ri["sigma"] == pytest.approx(ri["overlap"]["sigma"], rel=0.1)
+    assert all(b["sigma"] > 3.0 * ri["overlap"]["sigma"] for b in ri["beam_pattern"] if b["observable"])
     # the targets used are real spheres, found within 5 cm; at least 5 of the 7 were usable
     assert out["targets_used"] >= 5
     d = np.linalg.norm(out["targets_ne"][:, None, :] - np.array(SPHERES, float)[None], axis=2)
@@ -200,11 +202,12 @@ def test_calibrate_cli_sonar_mounting(surveys, tmp_path):
     _check_mounting(rep["values"], rep["sigma"], rep["observable"])
     np.testing.assert_allclose(cfg.sonar.lever_arm_frd, TRUE.lever_arm_frd, atol=0.05)
     np.testing.assert_allclose(cfg.sonar.mounting_rpy_deg[1:], np.degrees(TRUE.rpy_rad[1:]), atol=0.2)
-    # roll from the beam pattern (written with its sigma; from 0.5 deg in the given configuration)
+    # roll from the intensities (written with its sigma; from 0.5 deg in the given configuration)
     assert cfg.sonar.mounting_rpy_deg[0] == pytest.approx(np.degrees(rep["values"]["roll"]), abs=1e-5)
-    assert rep["roll_from_beam_pattern"]["observable"]
+    assert abs(cfg.sonar.mounting_rpy_deg[0] - np.degrees(TRUE.rpy_rad[0])) < 0.2
+    assert rep["roll_from_intensity"]["observable"] and rep["roll_from_intensity"]["overlap"]["observable"]
     head = out.read_text().splitlines()[:8]
-    assert any("sonar.roll" in h and "beam pattern" in h for h in head)
+    assert any("sonar.roll" in h and "from the intensities: overlap" in h for h in head)
     assert rep["inputs"][str(tmp_path / "pass0.mcap")]["navigation"].endswith("nav0.npz")
     assert len(rep["covariance"]) == 6 and rep["targets_used"] >= 5
     assert yaml.safe_load(out.read_text())["sonar"]["resolution_m"] == 0.05
@@ -225,11 +228,11 @@ def test_calibrate_cli_sonar_mounting_bad_input(tmp_path):
     assert not (tmp_path / "o.yaml").exists() and not (tmp_path / "sonar_mounting_report.json").exists()
 
 
-# ------------------------------------------------------------ roll from the beam pattern
+# ------------------------------------------------------------ roll from the intensities
 
 
-def _rolling_survey(texture, roll_amp_deg, seed=0):
-    survey = sim.SurveySpec(n_lines=3, line_length_m=60.0, line_spacing_m=20.0, altitude_m=8.0, roll_amp_rad=np.radians(roll_amp_deg))
+def _rolling_survey(texture, roll_amp_deg, seed=0, spacing=20.0, n_lines=3, length=60.0):
+    survey = sim.SurveySpec(n_lines=n_lines, line_length_m=length, line_spacing_m=spacing, altitude_m=8.0, roll_amp_rad=np.radians(roll_amp_deg))
     seabed = sim.SeabedSpec(texture_contrast=texture)
     sc = sim.SideScanScenario(survey=survey, mounting=TRUE, targets=(), seabed=seabed, sonar=sim.SonarSpec(n_samples=N_SAMPLES, max_range_m=MAX_RANGE), seed=seed)
     return sim.simulate_sidescan(sc)
@@ -258,3 +261,47 @@ def test_roll_from_beam_pattern():
     s = _rolling_survey(0.4, 0.0)
     out = C.roll_from_beam_pattern(s.pings, s.truth.poses, start, s.truth.seabed.bathymetry)
     assert not out["observable"] and np.isnan(out["roll"])
+
+
+def test_roll_from_overlap():
+    """The mounting roll (1 deg) from seabed cells seen on two passes, on a plain lawnmower: three
+    40 m lines 20 m apart (24 m range, adjacent swaths overlapping), the textured seabed, the
+    vehicle *not* rolling (the beam-pattern ratio then sees nothing). The reflectivity cancels cell
+    by cell; same-channel pairs of adjacent lines give the beam pattern's shape about -rho
+    (starboard) and +rho (port), the outer lines' opposite-channel strip ties them: within 0.2 deg
+    and 3 jackknife sigma (about 0.08 deg). One line has no cell seen twice."""
+    start = SonarMounting(TRUE.lever_arm_frd, np.array([0.0, TRUE.rpy_rad[1], TRUE.rpy_rad[2]]))
+    s = _rolling_survey(0.4, 0.0, length=40.0)
+    bathy = s.truth.seabed.bathymetry
+    out = C.roll_from_overlap([(s.pings, s.truth.poses)], start, bathy)
+    err = out["roll"] - TRUE.rpy_rad[0]
+    assert out["observable"] and out["n_cells"] > 4000 and out["n_cells_both_sides"] > 500 and out["n_pairs"] > 100_000
+    assert abs(err) < np.radians(0.2), np.degrees(out["roll"])
+    assert np.radians(0.02) < out["sigma"] < np.radians(0.15)
+    assert abs(err) < 3.0 * out["sigma"], (np.degrees(err), np.degrees(out["sigma"]))
+    # the residual is the speckle of bin means (~0.39 in log intensity), not the texture (0.4 more)
+    assert 0.3 < out["rms"] < 0.5
+    assert not C.roll_from_beam_pattern(s.pings, s.truth.poses, start, bathy)["observable"]
+    # calibrate_surveys' combined estimate: here the overlap alone is observable
+    comb = C._roll_from_intensity("intensity", [(s.pings, s.truth.poses)], start, bathy, [None])
+    assert comb["method"] == "overlap" and comb["roll"] == pytest.approx(out["roll"], abs=1e-12)
+    one = _rolling_survey(0.4, 0.0, n_lines=1, length=20.0)
+    got = C.roll_from_overlap([(one.pings, one.truth.poses)], start, one.truth.seabed.bathymetry)
+    assert not got["observable"] and got["n_cells"] == 0 and np.isnan(got["roll"])
+
+
+def test_roll_from_overlap_monte_carlo():
+    """Five lawnmowers over five seabeds (as above): the estimates' mean within 0.1 deg of the
+    truth, none off by 0.2 deg, and their spread not above 1.5x the mean jackknife sigma (10 runs
+    measured: mean 0.967 deg, spread 0.052 deg, mean sigma 0.087 deg - the jackknife is
+    conservative)."""
+    start = SonarMounting(TRUE.lever_arm_frd, np.array([0.0, TRUE.rpy_rad[1], TRUE.rpy_rad[2]]))
+    rolls, sigmas = [], []
+    for seed in range(1, 6):
+        s = _rolling_survey(0.4, 0.0, length=40.0, seed=seed)
+        out = C.roll_from_overlap([(s.pings, s.truth.poses)], start, s.truth.seabed.bathymetry)
+        rolls.append(out["roll"])
+        sigmas.append(out["sigma"])
+    err = np.degrees(np.array(rolls) - TRUE.rpy_rad[0])
+    assert abs(err.mean()) < 0.1 and np.max(np.abs(err)) < 0.2, err
+    assert np.std(err, ddof=1) < 1.5 * np.degrees(np.mean(sigmas)), (err, np.degrees(sigmas))

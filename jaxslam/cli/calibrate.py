@@ -12,8 +12,9 @@ report always has them) and ``tuning_report.json`` / ``.png`` beside it. Atomic,
 (``sonar.lever_arm_frd``, ``sonar.mounting_rpy_deg``) is fitted to re-observed objects by
 :func:`jaxslam.sonar.calibration.calibrate_surveys` (landmarks in local maps, JCBB association,
 leading-edge ranges in the raw pings, Levenberg-Marquardt with 1-sigma; the roll, which ranges
-cannot see, from the channels' intensity ratio while the vehicle rolls:
-:func:`jaxslam.sonar.calibration.roll_from_beam_pattern`); the configuration is written with the
+cannot see, from the intensities: the same seabed seen on different passes,
+:func:`jaxslam.sonar.calibration.roll_from_overlap`, combined with the channels' ratio on each ping
+while the vehicle rolls, :func:`jaxslam.sonar.calibration.roll_from_beam_pattern`); the configuration is written with the
 fitted values (unobservable components keep their initial value; 1-sigma and observability as
 header comments) and ``sonar_mounting_report.json`` beside it.
 The seabed is the ``--bathymetry`` grid (``depth_m``, ``origin_ne``, ``spacing_m`` about the
@@ -214,7 +215,8 @@ def run_sonar_mounting(args: argparse.Namespace, cfg) -> int:
     lines = ["jaxslam calibrate --what sonar-mounting: fitted sonar mounting (see sonar_mounting_report.json)"]
     for k in calibration.MOUNTING_NAMES:
         unit, f = ("m", 1.0) if k.startswith("lever") else ("deg", float(np.degrees(1.0)))
-        how = " (from the beam pattern)" if k == "roll" and (res.get("roll_from_beam_pattern") or {}).get("observable") else ""
+        ri = res.get("roll_from_intensity") or {}
+        how = f" (from the intensities: {ri['method']})" if k == "roll" and ri.get("observable") else ""
         lines.append(f"sonar.{k}: {vals[k] * f:.4f} {unit}, 1-sigma {sig[k] * f:.4f} {unit}{how}" + ("" if obs[k] else " (not observable: kept at its initial value)"))
     report = {
         "command": "calibrate --what sonar-mounting",
@@ -233,7 +235,7 @@ def run_sonar_mounting(args: argparse.Namespace, cfg) -> int:
         "targets_sigma_m": np.asarray(res["targets_sigma"]).tolist(),
         **{k: res[k] for k in ("chi2", "dof", "rms_residual_m", "n_observations", "n_rejected", "iterations", "result",
                                "targets_used", "targets_dropped", "landmarks_per_survey", "target_mean_sq_residual", "rounds",
-                               "roll_from_beam_pattern")},
+                               "roll_from_intensity")},
         "seconds": round(time.perf_counter() - t0, 3),
     }
     js = out.parent / "sonar_mounting_report.json"

@@ -43,7 +43,8 @@ transducer altitude, not ``l_z``, would be measured).  From range observations o
 * ``l_x`` and pitch: ``l_x`` shifts every return along track, pitch by ``h tan(pitch)``; only
   ``l_x + h pitch`` is observable at one altitude ``h``, both with passes at two altitudes.
 * roll is **never** observable from ranges: it turns the fan inside its own plane, which moves
-  no return (only the beam pattern, i.e. intensities).
+  no return (only the beam pattern, i.e. intensities: :func:`roll_from_overlap`, the same seabed
+  seen on several passes, and :func:`roll_from_beam_pattern`, the two channels of each ping).
 
 The fit carries a weak Gaussian prior on the mounting (``prior_sigma``, default 1 m and 10 deg
 about the initial guess) so that unobservable directions stay put; a component is reported
@@ -75,6 +76,7 @@ __all__ = [
     "merge_landmarks",
     "calibrate_surveys",
     "roll_from_beam_pattern",
+    "roll_from_overlap",
 ]
 
 MOUNTING_NAMES = ("lever_x", "lever_y", "lever_z", "roll", "pitch", "yaw")
@@ -486,6 +488,34 @@ def merge_landmarks(positions: list[np.ndarray], merge_radius_m: float = 1.5) ->
     return np.stack(centres), np.array([len(m) for m in members], np.int64)
 
 
+ROLL_METHODS = ("intensity", "overlap", "beam_pattern", "keep")
+
+
+def _roll_from_intensity(method: str, surveys, mounting, seabed, bottoms) -> dict:
+    """The roll estimate :func:`calibrate_surveys` puts in its prior: ``"overlap"``
+    (:func:`roll_from_overlap` over all surveys), ``"beam_pattern"`` (:func:`roll_from_beam_pattern`
+    per survey) or ``"intensity"``: every observable one of these, combined by inverse variance
+    (their noises are nearly independent: speckle in the overlap, the seabed texture in the
+    beam-pattern ratio; where the passes overlap the overlap estimate carries almost all the
+    weight). Returns ``{"method", "roll", "sigma", "observable", "overlap", "beam_pattern"}``
+    (``overlap``: its result or None; ``beam_pattern``: the per-survey results or None)."""
+    info = {"overlap": None, "beam_pattern": None}
+    est = []
+    if method in ("intensity", "overlap"):
+        info["overlap"] = roll_from_overlap(surveys, mounting, seabed, bottoms)
+        est.append(("overlap", info["overlap"]))
+    if method in ("intensity", "beam_pattern"):
+        info["beam_pattern"] = [roll_from_beam_pattern(pg, po, mounting, seabed, bt) for (pg, po), bt in zip(surveys, bottoms)]
+        est += [("beam_pattern", e) for e in info["beam_pattern"]]
+    good = [(m, e) for m, e in est if e["observable"] and np.isfinite(e["sigma"]) and e["sigma"] > 0]
+    if not good:
+        return {**info, "method": method, "roll": float("nan"), "sigma": float("nan"), "observable": False}
+    w = np.array([1.0 / e["sigma"] ** 2 for _, e in good])
+    r_hat = float(np.sum(w * np.array([e["roll"] for _, e in good])) / w.sum())
+    used = "+".join(dict.fromkeys(m for m, _ in good))
+    return {**info, "method": used, "roll": r_hat, "sigma": float(1.0 / np.sqrt(w.sum())), "observable": True}
+
+
 def calibrate_surveys(
     surveys: list,
     seabed: Union[float, Bathymetry],
@@ -501,7 +531,7 @@ def calibrate_surveys(
     min_passes: int = 2,
     target_chi2_ratio: float = 4.0,
     rounds: int = 2,
-    roll: str = "beam_pattern",
+    roll: str = "intensity",
     progress=None,
     **calibrate_kw,
 ) -> dict:
@@ -527,12 +557,14 @@ def calibrate_surveys(
     landmark positions; the second round re-detects with the corrected mounting (sharper maps,
     landmarks where the objects are, gates around the right ranges) and refits from there.  The
     fit's prior stays centred on ``initial`` (:func:`calibrate_mounting`), so the roll, which the
-    ranges cannot see, keeps its initial value, unless ``roll="beam_pattern"`` (default) and the
-    vehicle rolled enough for :func:`roll_from_beam_pattern` (per survey, combined by inverse
-    variance, at the start of the last round, with the lever arm, pitch and yaw of the round
-    before): then the roll's prior is that estimate with its 1-sigma (reported under
-    ``roll_from_beam_pattern``; ``observable["roll"]`` when that sigma is below
-    ``observable_ratio`` x 10 deg).
+    ranges cannot see, keeps its initial value unless the intensities give it (``roll``, one of
+    :data:`ROLL_METHODS`: ``"intensity"`` (default) combines :func:`roll_from_overlap`, the same
+    seabed seen on different passes, with :func:`roll_from_beam_pattern` per
+    survey, by inverse variance; ``"overlap"`` / ``"beam_pattern"`` use one; ``"keep"`` none),
+    estimated at the start of the last round with the lever arm, pitch and yaw of the round
+    before: then the roll's prior is that estimate with its 1-sigma (reported under
+    ``roll_from_intensity``; ``observable["roll"]`` when that sigma is below ``observable_ratio`` x
+    10 deg).
 
     Targets are spheres of ``radius_m`` (calibration spheres; 0: point reflectors) whose centre
     stands ``height_m`` (default ``radius_m``) above the seabed.  ``progress`` (optional) is
@@ -561,19 +593,14 @@ def calibrate_surveys(
     current = initial
     say = progress or (lambda msg: None)
     roll_info = None
-    if roll not in ("beam_pattern", "keep"):
-        raise ValueError(f"roll: 'beam_pattern' or 'keep', got {roll!r}")
+    if roll not in ROLL_METHODS:
+        raise ValueError(f"roll: one of {ROLL_METHODS}, got {roll!r}")
     for rnd in range(rounds):
-        if roll == "beam_pattern" and rnd == rounds - 1:
+        if roll != "keep" and rnd == rounds - 1:
             # with the lever arm, pitch and yaw of the previous round (the depressions depend on them)
-            est = [roll_from_beam_pattern(pg, po, current, seabed, bt) for (pg, po), bt in zip(surveys, bottoms)]
-            good = [e for e in est if e["observable"] and np.isfinite(e["sigma"]) and e["sigma"] > 0]
-            roll_info = {"per_survey": est, "observable": bool(good)}
-            if good:
-                w = np.array([1.0 / e["sigma"] ** 2 for e in good])
-                r_hat = float(np.sum(w * np.array([e["roll"] for e in good])) / w.sum())
-                r_sig = float(1.0 / np.sqrt(w.sum()))
-                roll_info.update(roll=r_hat, sigma=r_sig)
+            roll_info = _roll_from_intensity(roll, surveys, current, seabed, bottoms)
+            if roll_info["observable"]:
+                r_hat, r_sig = roll_info["roll"], roll_info["sigma"]
                 ps = list(prior.get("prior_sigma", (1.0, 1.0, 1.0, np.radians(10.0), np.radians(10.0), np.radians(10.0))))
                 ps[3] = min(ps[3], r_sig)
                 prior["prior_sigma"] = tuple(ps)
@@ -581,7 +608,7 @@ def calibrate_surveys(
                 rpy[0] = r_hat
                 initial = SonarMounting(np.asarray(initial.lever_arm_frd, np.float64), rpy)
                 current = SonarMounting(np.asarray(current.lever_arm_frd, np.float64), np.r_[r_hat, np.asarray(current.rpy_rad)[1:]])
-                say(f"roll from the beam pattern: {np.degrees(r_hat):.3f} deg (1-sigma {np.degrees(r_sig):.3f})")
+                say(f"roll from the intensities ({roll_info['method']}): {np.degrees(r_hat):.3f} deg (1-sigma {np.degrees(r_sig):.3f})")
         per_survey, landmark_pos = [], []
         for sw, (pings, poses) in zip(swaths, surveys):
             layers = maps_mod.build_local_maps(sw, poses, current, maps_mod.MapConfig(resolution_m=resolution_m, window_pings=window_pings))
@@ -637,7 +664,7 @@ def calibrate_surveys(
     out["landmarks_per_survey"] = per_survey
     out["target_mean_sq_residual"] = [float(m) for m in msr]
     out["rounds"] = int(rounds)
-    out["roll_from_beam_pattern"] = roll_info
+    out["roll_from_intensity"] = roll_info
     if roll_info is not None and roll_info["observable"]:
         ratio = calibrate_kw.get("observable_ratio", 0.1)
         out["observable"] = {**out["observable"], "roll": bool(roll_info["sigma"] < ratio * np.radians(10.0))}
@@ -658,56 +685,21 @@ def _target_residuals(poses, obs, seabed, out) -> np.ndarray:
     return np.array([np.mean(w[obs.target == t]) for t in range(T)])
 
 
-# ------------------------------------------------------------ roll from the beam pattern
+# ------------------------------------------------------------ roll from the intensities
 
 
-def roll_from_beam_pattern(
-    pings,
-    poses: PingPoses,
-    mounting: SonarMounting = SonarMounting(),
-    seabed: Union[None, float, Bathymetry] = None,
-    first_return_m: Optional[np.ndarray] = None,
-    *,
-    degree: int = 4,
-    depression_deg: tuple = (10.0, 80.0),
-    n_bins: int = 48,
-    blocks: int = 16,
-    min_vehicle_roll_std_deg: float = 0.3,
-) -> dict:
-    """The mounting roll from the port / starboard intensities (the range residuals cannot see
-    it: module notes).
+def _channel_bins(pings, poses: PingPoses, mounting: SonarMounting, seabed, first_return_m, n_bins: int):
+    """Each ping's channels averaged in ``n_bins`` slant-range bins, the same ranges on both sides,
+    from just beyond the later first return to the maximum range; every bin georeferenced on
+    ``seabed`` (a :class:`~jaxslam.sonar.geometry.Bathymetry`, a flat NED depth, or None: flat at
+    the first-return altitude under each ping) with the mounting's lever arm, pitch and yaw and
+    *zero* roll (the roll is what the callers estimate).
 
-    Each ping's channels are averaged in ``n_bins`` slant-range bins (the same ranges on both
-    sides, so range loss and TVG cancel in their ratio). Every bin is georeferenced on ``seabed``
-    (a :class:`~jaxslam.sonar.geometry.Bathymetry`, a flat NED depth, or None: flat at the
-    first-return altitude under each ping) with the mounting's lever arm, pitch and yaw and *zero*
-    roll, giving its sonar-frame depressions ``a_s``, ``a_p`` (they include the vehicle's roll) and
-    Lambert incidences ``psi_s``, ``psi_p`` on the seabed. With the mounting roll ``rho`` turning
-    the fan's ``y`` axis down, the beam sees the starboard return at ``a_s - rho`` and the port one
-    at ``a_p + rho``, so
-
-        y = log I_stbd - log I_port = b0 + L(a_s - rho) - L(a_p + rho)
-            + log cos^2 psi_s - log cos^2 psi_p + (reflectivity ratio),
-
-    ``L = log B`` the beam pattern (unknown: a polynomial of ``degree``, no datasheet needed) and
-    ``b0`` a gain mismatch. The vehicle's roll motion and the relief make ``a_s != a_p``, which is
-    what separates ``L`` from ``rho``. Fitted by variable projection (linear least squares in
-    ``b0`` and ``L``'s coefficients for each ``rho``, bounded 1-D minimisation over ``rho``) with a
-    3-MAD trim of outliers (targets, shadows). 1-sigma: jackknife over ``blocks`` blocks of
-    consecutive pings (texture and speckle are correlated along track; per-sample least-squares
-    errors would be far too small).
-
-    Assumptions: both channels have the same beam pattern up to a gain; the seabed's
-    reflectivity has no preferred side on average. Without roll motion (``std(phi) <
-    min_vehicle_roll_std_deg``, ``phi`` the sonar ``y`` axis below horizontal with zero mounting
-    roll) ``a_s`` and ``a_p`` differ only through the relief (over a flat seabed they are equal)
-    and ``rho`` is barely or not at all separable from ``L``: ``observable`` is then False and
-    ``roll`` NaN.
-
-    Returns ``{"roll": rad, "sigma": rad, "observable": bool, "vehicle_roll_std": rad, "n_bins":
-    bins used, "rms": residual}``."""
-    from scipy.optimize import minimize_scalar
-
+    Returns ``(bins, phi)``: ``bins[side]`` for ``"starboard"`` / ``"port"`` holds (P, n_bins)
+    arrays ``I`` (mean linear intensity), ``cnt`` (samples averaged), ``a`` (sonar-frame
+    depression, rad, NaN where the bin has no seabed return), ``cos_psi`` (Lambert incidence on
+    the seabed's profile in the beam plane), ``r`` (bin-centre slant range, m) and ``points``
+    (P, n_bins, 3) NED; ``phi`` (P,) is the sonar ``y`` axis below horizontal (rad)."""
     P = np.asarray(poses.p_ned, np.float64)
     R = np.asarray(poses.R_ned_frd, np.float64)
     if first_return_m is None:
@@ -717,22 +709,21 @@ def roll_from_beam_pattern(
     fr = np.asarray(first_return_m, np.float64)
     rpy0 = np.array([0.0, mounting.rpy_rad[1], mounting.rpy_rad[2]], np.float64)
     p_s, R_ns = (np.asarray(a) for a in geometry.transducer_poses(P, R, (jnp.asarray(mounting.lever_arm_frd, jnp.float64), jnp.asarray(rpy0))))
-    phi = np.arcsin(np.clip(R_ns[:, 2, 1], -1.0, 1.0))  # (P,) sonar y axis below horizontal
-    out = {"vehicle_roll_std": float(np.std(phi))}
+    phi = np.arcsin(np.clip(R_ns[:, 2, 1], -1.0, 1.0))
     Pn, S = pings.port.shape
     rmax = np.asarray(pings.slant_range_m, np.float64)
     fr_max = np.nanmax(fr, axis=1)
-    # slant-range bins from just beyond the later first return to the maximum range
     f = (np.arange(n_bins) + 0.5) / n_bins
     r0 = np.where(np.isfinite(fr_max), 1.05 * fr_max, rmax)
     rb = r0[:, None] + f[None, :] * (rmax - r0)[:, None]  # (P, n_bins) bin centres
-    half = 0.5 * (rmax - r0) / n_bins
-    j = np.arange(S)[None, None, :]
-    rs = (j + 0.5) * (rmax / S)[:, None, None]
-    inb = np.abs(rs - rb[:, :, None]) <= half[:, None, None]  # (P, n_bins, S)
-    cnt = inb.sum(axis=2)
-    Is = np.einsum("pbs,ps->pb", inb, np.asarray(pings.starboard, np.float64)) / np.maximum(cnt, 1)
-    Ip = np.einsum("pbs,ps->pb", inb, np.asarray(pings.port, np.float64)) / np.maximum(cnt, 1)
+    half = (0.5 * (rmax - r0) / n_bins)[:, None]
+    # bin b holds the samples j with |(j + 0.5) dr - rb| <= half: a contiguous run [j0, j1], so
+    # its sum is a difference of the channel's cumulative sums
+    dr = (rmax / S)[:, None]
+    j0 = np.clip(np.ceil((rb - half) / dr - 0.5), 0, S).astype(np.int64)
+    j1 = np.clip(np.floor((rb + half) / dr - 0.5), -1, S - 1).astype(np.int64)
+    cnt = np.maximum(j1 - j0 + 1, 0)
+    rows = np.arange(Pn)[:, None]
     flat = not isinstance(seabed, Bathymetry)
     if seabed is None:  # flat at the first-return altitude under each ping
         depth = p_s[:, 2] + np.nanmean(fr, axis=1)
@@ -740,8 +731,10 @@ def roll_from_beam_pattern(
         depth = np.full(Pn, float(seabed))
     else:
         bathy = _seabed_jax(seabed)
-    geo = {}
+    bins = {}
     for name, sg in (("starboard", 1.0), ("port", -1.0)):
+        cs = np.concatenate([np.zeros((Pn, 1)), np.cumsum(np.asarray(getattr(pings, name), np.float64), axis=1)], axis=1)
+        I = np.where(cnt > 0, cs[rows, np.maximum(j1 + 1, j0)] - cs[rows, j0], 0.0) / np.maximum(cnt, 1)
         if flat:
             a, _ = jax.vmap(jax.vmap(geometry.flat_depression, in_axes=(0, None, None, None, None)), in_axes=(0, 0, 0, None, 0))(
                 jnp.asarray(rb), jnp.asarray(p_s), jnp.asarray(R_ns), sg, jnp.asarray(depth))
@@ -749,6 +742,7 @@ def roll_from_beam_pattern(
             # flat seabed: the incidence is the NED depression of the ray
             ray = np.asarray(jax.vmap(jax.vmap(geometry.beam_vector, in_axes=(None, None, 0)), in_axes=(0, None, 0))(jnp.asarray(R_ns), sg, jnp.asarray(a)))
             cos_psi = np.abs(ray[..., 2])
+            pts = p_s[:, None, :] + rb[..., None] * ray
         else:
             ret = geometry.returns_vmapped(jnp.asarray(p_s), jnp.asarray(R_ns), jnp.asarray(rb), sg, bathy)
             a = np.where(np.asarray(ret.valid), np.asarray(ret.depression_rad), np.nan)
@@ -765,46 +759,276 @@ def roll_from_beam_pattern(
             nrm = np.concatenate([-grad, np.ones(grad.shape[:-1] + (1,))], axis=-1)
             nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
             cos_psi = np.abs(np.einsum("pbk,pbk->pb", nrm, ray))
-        geo[name] = (a, cos_psi)
-    (a_s, c_s), (a_p, c_p) = geo["starboard"], geo["port"]
-    lo, hi = np.radians(depression_deg[0]), np.radians(depression_deg[1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        y = np.log(Is) - np.log(Ip) - 2.0 * (np.log(c_s) - np.log(c_p))
-    ok = (cnt >= 2) & np.isfinite(y) & np.isfinite(a_s) & np.isfinite(a_p) & (np.minimum(a_s, a_p) >= lo) & (np.maximum(a_s, a_p) <= hi)
-    yb, asb, apb = y[ok], a_s[ok], a_p[ok]
-    ping_b = np.nonzero(ok)[0]
-    out["n_bins"] = int(ok.sum())
-    if np.std(phi) < np.radians(min_vehicle_roll_std_deg) or yb.size < 10 * (degree + 2):
-        return {**out, "roll": float("nan"), "sigma": float("nan"), "observable": False, "rms": float("nan")}
+        bins[name] = {"I": I, "cnt": cnt, "a": a, "cos_psi": cos_psi, "r": rb, "points": pts}
+    return bins, phi
+
+
+def _fit_roll(y, a_s, a_p, extra, block, *, degree: int, lo: float, hi: float, n_blocks: int, s1=1.0, s2=-1.0) -> dict:
+    """``rho`` in ``y = b0 (s1 - s2) / 2 + extra @ k + L(a_s - s1 rho) - L(a_p - s2 rho)`` (``s1``,
+    ``s2``: +1 starboard, -1 port, per row or scalars; default a starboard-port ratio) with ``L`` a
+    polynomial of ``degree`` on ``[lo, hi]`` (no constant: it cancels) by variable projection: linear least
+    squares in ``b0``, ``k`` and ``L``'s coefficients for each ``rho`` (normal equations of the
+    column-scaled design), bounded 1-D minimisation over ``rho``; two rounds of a 3-MAD trim
+    (targets, shadows). 1-sigma: delete-a-block jackknife over the ``block`` labels (the
+    residuals are correlated within a block; per-sample least-squares errors would be too
+    small). Returns ``{"roll", "sigma", "rms", "n_used"}`` (rad)."""
+    from scipy.optimize import minimize_scalar
+
     mid, sc = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    extra = np.zeros((y.size, 0)) if extra is None else np.asarray(extra, np.float64).reshape(y.size, -1)
+    s1 = np.broadcast_to(np.asarray(s1, np.float64), y.shape)
+    s2 = np.broadcast_to(np.asarray(s2, np.float64), y.shape)
+    gain = 0.5 * (s1 - s2)  # the channels' gain ratio enters starboard-port pairs only
+    ne = extra.shape[1]
 
-    def design(rho, sel):
-        us, up = (asb[sel] - rho - mid) / sc, (apb[sel] + rho - mid) / sc
-        cols = [us**k - up**k for k in range(1, degree + 1)]
-        return np.stack([np.ones(sel.sum())] + cols, axis=1)
-
-    def fit(rho, sel):
-        A = design(rho, sel)
-        coef, *_ = np.linalg.lstsq(A, yb[sel], rcond=None)
-        res = yb[sel] - A @ coef
+    def sse(rho, d):
+        """Residual sum of squares and residuals at ``rho`` on the rows ``d`` (:func:`rows`)."""
+        s_, p_, ex, ys, g1, g2, gn = d
+        us, up = (s_ - g1 * rho - mid) / sc, (p_ - g2 * rho - mid) / sc
+        A = np.empty((us.size, 1 + ne + degree))
+        A[:, 0] = gn
+        A[:, 1 : 1 + ne] = ex
+        ps, pp = us.copy(), up.copy()
+        for k in range(degree):  # u^(k+1) by products (an integer power calls pow())
+            A[:, 1 + ne + k] = ps - pp
+            ps *= us
+            pp *= up
+        G = A.T @ A
+        s = np.sqrt(np.diag(G))
+        s = np.where(s > 0, s, 1.0)
+        c, *_ = np.linalg.lstsq(G / np.outer(s, s), (A.T @ ys) / s, rcond=None)
+        res = ys - A @ (c / s)
         return float(res @ res), res
 
-    def solve(sel):
-        bound = np.radians(15.0)
-        m = minimize_scalar(lambda q: fit(q, sel)[0], bounds=(-bound, bound), method="bounded", options={"xatol": 1e-7})
-        return float(m.x)
+    def rows(sel):
+        return a_s[sel], a_p[sel], extra[sel], y[sel], s1[sel], s2[sel], gain[sel]
 
-    every = np.ones(yb.size, bool)
+    def solve(sel, around=None):
+        b = np.radians(15.0)
+        lo_b, hi_b = (-b, b) if around is None else (around - np.radians(3.0), around + np.radians(3.0))
+        d = rows(sel)
+        return float(minimize_scalar(lambda q: sse(q, d)[0], bounds=(lo_b, hi_b), method="bounded", options={"xatol": 1e-7}).x)
+
+    every = np.ones(y.size, bool)
     sel = every
     rho = solve(sel)
     for _ in range(2):  # trim outliers (targets, shadows) and refit
-        _, res_all = fit(rho, every)
+        _, res_all = sse(rho, rows(every))
         mad = 1.4826 * np.median(np.abs(res_all - np.median(res_all)))
         sel = np.abs(res_all) < 3.0 * mad
         rho = solve(sel)
-    blk = np.minimum((ping_b * blocks) // max(Pn, 1), blocks - 1)
-    jk = np.array([solve(sel & (blk != k)) for k in range(blocks) if np.any(sel & (blk == k))])
+    jk = np.array([solve(sel & (block != k), rho) for k in range(n_blocks) if np.any(sel & (block == k))])
     nb = jk.size
     sigma = float(np.sqrt((nb - 1) / nb * np.sum((jk - jk.mean()) ** 2))) if nb > 1 else float("nan")
-    _, res = fit(rho, sel)
-    return {**out, "roll": rho, "sigma": sigma, "observable": True, "rms": float(np.sqrt(np.mean(res**2)))}
+    _, res = sse(rho, rows(sel))
+    return {"roll": rho, "sigma": sigma, "rms": float(np.sqrt(np.mean(res**2))), "n_used": int(sel.sum())}
+
+
+def roll_from_beam_pattern(
+    pings,
+    poses: PingPoses,
+    mounting: SonarMounting = SonarMounting(),
+    seabed: Union[None, float, Bathymetry] = None,
+    first_return_m: Optional[np.ndarray] = None,
+    *,
+    degree: int = 4,
+    depression_deg: tuple = (10.0, 80.0),
+    n_bins: int = 48,
+    blocks: int = 16,
+    min_vehicle_roll_std_deg: float = 0.3,
+) -> dict:
+    """The mounting roll from the port / starboard intensities of the same pings (the range
+    residuals cannot see it: module notes). :func:`roll_from_overlap` (the same seabed seen on
+    different passes) is far more precise where passes overlap.
+
+    Each ping's channels are averaged in ``n_bins`` slant-range bins (the same ranges on both
+    sides, so range loss and TVG cancel in their ratio) and georeferenced with zero roll
+    (:func:`_channel_bins`), giving the sonar-frame depressions ``a_s``, ``a_p`` (they include
+    the vehicle's roll) and Lambert incidences ``psi_s``, ``psi_p`` on the seabed. With the
+    mounting roll ``rho`` turning the fan's ``y`` axis down, the beam sees the starboard return at
+    ``a_s - rho`` and the port one at ``a_p + rho``, so
+
+        y = log I_stbd - log I_port = b0 + L(a_s - rho) - L(a_p + rho)
+            + log cos^2 psi_s - log cos^2 psi_p + (reflectivity ratio),
+
+    ``L = log B`` the beam pattern (unknown: a polynomial of ``degree``, no datasheet needed) and
+    ``b0`` a gain mismatch. The vehicle's roll motion and the relief make ``a_s != a_p``, which is
+    what separates ``L`` from ``rho``. Fitted by :func:`_fit_roll`, jackknifed over ``blocks``
+    blocks of consecutive pings (texture and speckle are correlated along track). The two sides
+    of a ping see different seabed, so the reflectivity texture does not cancel: it is this
+    estimator's noise (about 1 deg 1-sigma for 180 m of line over a log-normal texture of
+    contrast 0.4).
+
+    Assumptions: both channels have the same beam pattern up to a gain; the seabed's
+    reflectivity has no preferred side on average. Without roll motion (``std(phi) <
+    min_vehicle_roll_std_deg``, ``phi`` the sonar ``y`` axis below horizontal with zero mounting
+    roll) ``a_s`` and ``a_p`` differ only through the relief (over a flat seabed they are equal)
+    and ``rho`` is barely or not at all separable from ``L``: ``observable`` is then False and
+    ``roll`` NaN.
+
+    Returns ``{"roll": rad, "sigma": rad, "observable": bool, "vehicle_roll_std": rad, "n_bins":
+    bins used, "rms": residual}``."""
+    bins, phi = _channel_bins(pings, poses, mounting, seabed, first_return_m, n_bins)
+    out = {"vehicle_roll_std": float(np.std(phi))}
+    st, po = bins["starboard"], bins["port"]
+    lo, hi = np.radians(depression_deg[0]), np.radians(depression_deg[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        y = np.log(st["I"]) - np.log(po["I"]) - 2.0 * (np.log(st["cos_psi"]) - np.log(po["cos_psi"]))
+    a_s, a_p = st["a"], po["a"]
+    ok = (st["cnt"] >= 2) & np.isfinite(y) & np.isfinite(a_s) & np.isfinite(a_p) & (np.minimum(a_s, a_p) >= lo) & (np.maximum(a_s, a_p) <= hi)
+    out["n_bins"] = int(ok.sum())
+    if np.std(phi) < np.radians(min_vehicle_roll_std_deg) or ok.sum() < 10 * (degree + 2):
+        return {**out, "roll": float("nan"), "sigma": float("nan"), "observable": False, "rms": float("nan")}
+    ping_b = np.nonzero(ok)[0]
+    Pn = pings.port.shape[0]
+    blk = np.minimum((ping_b * blocks) // max(Pn, 1), blocks - 1)
+    fit = _fit_roll(y[ok], a_s[ok], a_p[ok], None, blk, degree=degree, lo=lo, hi=hi, n_blocks=blocks)
+    return {**out, "roll": fit["roll"], "sigma": fit["sigma"], "observable": True, "rms": fit["rms"]}
+
+
+def _cell_pairs(key_s: np.ndarray, key_p: np.ndarray, max_per_cell: int, rng: np.random.Generator):
+    """Index pairs ``(i, j)`` with ``key_s[i] == key_p[j]`` (every starboard observation of a cell
+    with every port one, at most ``max_per_cell`` pairs per cell, drawn at random beyond that)."""
+    os_, op = np.argsort(key_s, kind="stable"), np.argsort(key_p, kind="stable")
+    ks, kp = key_s[os_], key_p[op]
+    cells = np.intersect1d(ks, kp)
+    s0, s1 = np.searchsorted(ks, cells), np.searchsorted(ks, cells, "right")
+    p0, p1 = np.searchsorted(kp, cells), np.searchsorted(kp, cells, "right")
+    ns, npp = s1 - s0, p1 - p0
+    total = ns * npp
+    take = np.minimum(total, max_per_cell)
+    cid = np.repeat(np.arange(cells.size), take)
+    start = np.repeat(np.cumsum(take) - take, take)
+    k = np.arange(take.sum()) - start  # 0..take-1 within the cell
+    big = total[cid] > take[cid]
+    # beyond max_per_cell: a random subset of the cell's ns x np combinations (with replacement)
+    k = np.where(big, (rng.random(k.size) * total[cid]).astype(np.int64), k)
+    i = os_[s0[cid] + k // npp[cid]]
+    j = op[p0[cid] + k % npp[cid]]
+    return i, j, cells.size
+
+
+def _pairs_within(key: np.ndarray, apart: np.ndarray, min_apart: float, max_per_cell: int, rng: np.random.Generator):
+    """Index pairs ``(i, j)``, ``i != j``, with ``key[i] == key[j]`` and ``|apart[i] - apart[j]| >
+    min_apart``: of each cell's ``n (n - 1) / 2`` pairs all, or ``max_per_cell`` drawn at random."""
+    o = np.argsort(key, kind="stable")
+    ks = key[o]
+    cells, start, n = np.unique(ks, return_index=True, return_counts=True)
+    total = n * (n - 1) // 2
+    take = np.minimum(total, max_per_cell)
+    cid = np.repeat(np.arange(cells.size), take)
+    k = np.arange(take.sum()) - np.repeat(np.cumsum(take) - take, take)
+    big = total[cid] > take[cid]
+    k = np.where(big, (rng.random(k.size) * total[cid]).astype(np.int64), k)
+    # the k-th pair (a < b) of n items: b = floor((1 + sqrt(1 + 8 k)) / 2), a = k - b (b - 1) / 2
+    b = np.floor((1.0 + np.sqrt(1.0 + 8.0 * k)) / 2.0).astype(np.int64)
+    b = np.where(b * (b - 1) // 2 > k, b - 1, b)
+    a = k - b * (b - 1) // 2
+    i, j = o[start[cid] + a], o[start[cid] + b]
+    keep = np.abs(apart[i] - apart[j]) > min_apart
+    return i[keep], j[keep]
+
+
+def roll_from_overlap(
+    surveys: list,
+    mounting: SonarMounting = SonarMounting(),
+    seabed: Union[None, float, Bathymetry] = None,
+    first_returns: Optional[list] = None,
+    *,
+    cell_m: float = 0.5,
+    degree: int = 4,
+    depression_deg: tuple = (5.0, 80.0),
+    n_bins: int = 96,
+    blocks: int = 16,
+    min_cells: int = 200,
+    max_pairs_per_cell: int = 64,
+    same_side: bool = True,
+    min_apart_s: float = 10.0,
+) -> dict:
+    """The mounting roll from seabed cells seen on several passes (the side-scan analogue of the
+    multibeam patch test, where the roll is read from the same seabed seen from different lines).
+
+    ``surveys``: ``[(pings, poses), ...]`` (one or several surveys: cells are matched across all
+    of them); ``first_returns``: their first returns (:func:`jaxslam.sonar.swath.track_bottom`),
+    default tracked here. Each ping's channels are binned and georeferenced with zero roll
+    (:func:`_channel_bins`); every bin falls in a ``cell_m`` NED grid cell. A bin of channel
+    ``s`` (+1 starboard, -1 port) sees its cell at beam angle ``a - s rho`` (the mounting roll
+    ``rho`` turns the starboard beam down and the port beam up), so for two bins of the same
+    cell, ``1`` and ``2``,
+
+        y = log I_1 - log I_2 - 2 (log cos psi_1 - log cos psi_2)
+          = b0 (s_1 - s_2) / 2 + L(a_1 - s_1 rho) - L(a_2 - s_2 rho) + k1 (log r_1 - log r_2) + k2 (r_1 - r_2),
+
+    with ``L`` the unknown beam pattern (a polynomial of ``degree``), ``b0`` the channels' gain
+    ratio, ``k1``, ``k2`` spreading and absorption (the two ranges differ; TVG applied or not,
+    these columns take it). The cell's reflectivity is in both terms and **cancels** (the texture
+    that limits :func:`roll_from_beam_pattern` is gone); what remains is speckle. Pairs of the
+    same channel (adjacent lines of a lawnmower see their overlap with the same channel, a second
+    survey at another altitude sees it again) give ``L``'s shape about ``-rho`` for starboard and
+    ``+rho`` for port; pairs of opposite channels tie the two directly; the different depressions
+    at which the passes see a cell separate ``L`` from ``rho`` without any roll motion. Only bins
+    more than ``min_apart_s`` apart in time are paired (other passes; the same pass sees a cell at
+    nearly the same angle), at most ``max_pairs_per_cell`` per cell (drawn at random beyond);
+    ``same_side=False`` pairs opposite channels only. Fitted by :func:`_fit_roll`, jackknifed over
+    ``blocks`` spatial blocks (quantiles of the cells along the overlap's principal axis). The
+    misregistration ``cell_m`` allows (and any navigation error) leaves texture in ``y``, small
+    against the speckle for texture scales above ~1 m.
+
+    Assumptions: both channels have the same beam pattern up to a gain, and tilts mirrored about
+    the vertical (the mounting roll adds to one and subtracts from the other); Lambert's
+    ``cos^2`` backscatter; the trajectory and the other mounting parameters known (run it after
+    the range fit). ``observable``: at least ``min_cells`` cells seen on two passes and a finite
+    jackknife sigma; a single line has none (``observable`` False, ``roll`` NaN).
+
+    On the simulator (seabed texture of contrast 0.4, vehicle not rolling, truth 1 deg), one
+    3-line lawnmower of 40 m lines with adjacent swaths overlapping: 1-sigma ~0.08 deg; the test
+    surveys of ``calibrate_surveys`` (two altitudes): ~0.05 deg.
+
+    Returns ``{"roll": rad, "sigma": rad, "observable": bool, "n_cells", "n_cells_both_sides",
+    "n_pairs", "rms"}`` (``n_cells_both_sides``: cells in a pair of opposite channels)."""
+    lo, hi = np.radians(depression_deg[0]), np.radians(depression_deg[1])
+    cols = {"starboard": [], "port": []}
+    for k, (pings, poses) in enumerate(surveys):
+        fr = None if first_returns is None else first_returns[k]  # (P, 2) or None
+        bins, _ = _channel_bins(pings, poses, mounting, seabed, fr, n_bins)
+        stamps = np.asarray(pings.stamp_ns, np.int64)
+        for side, d in bins.items():
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ok = (d["cnt"] >= 2) & (d["I"] > 0) & np.isfinite(d["a"]) & (d["a"] >= lo) & (d["a"] <= hi) & (d["cos_psi"] > 0)
+            pi, bi = np.nonzero(ok)
+            pts = d["points"][pi, bi]
+            cols[side].append(np.stack([
+                pts[:, 0], pts[:, 1], np.log(d["I"][pi, bi]), d["a"][pi, bi], np.log(d["cos_psi"][pi, bi]),
+                np.log(d["r"][pi, bi]), d["r"][pi, bi], 1e6 * k + 1e-9 * (stamps[pi] - stamps[0])], axis=1))  # fmt: skip
+    S, Q = (np.concatenate(cols[s]) if cols[s] else np.zeros((0, 8)) for s in ("starboard", "port"))
+
+    def key(X):
+        c = np.floor(X[:, :2] / cell_m).astype(np.int64)
+        return (c[:, 0] << 32) + (c[:, 1] & 0xFFFFFFFF)
+
+    rng = np.random.default_rng(0)
+    if same_side:
+        X = np.concatenate([S, Q])
+        sg = np.r_[np.ones(S.shape[0]), -np.ones(Q.shape[0])]
+        i, j = _pairs_within(key(X), X[:, 7], min_apart_s, max_pairs_per_cell, rng)
+        A, B, s1, s2 = X[i], X[j], sg[i], sg[j]
+        n_cells = np.unique(key(A)).size
+        n_cross = int(np.unique(key(A[s1 != s2])).size)
+    else:
+        i, j, n_cells = _cell_pairs(key(S), key(Q), max_pairs_per_cell, rng)
+        A, B, s1, s2 = S[i], Q[j], 1.0, -1.0
+        n_cross = n_cells
+    out = {"n_cells": int(n_cells), "n_cells_both_sides": n_cross, "n_pairs": int(i.size)}
+    if n_cells < min_cells:
+        return {**out, "roll": float("nan"), "sigma": float("nan"), "observable": False, "rms": float("nan")}
+    y = A[:, 2] - B[:, 2] - 2.0 * (A[:, 4] - B[:, 4])
+    extra = np.stack([A[:, 5] - B[:, 5], A[:, 6] - B[:, 6]], axis=1)
+    ne = 0.5 * (A[:, :2] + B[:, :2])
+    c = ne - ne.mean(axis=0)
+    axis = np.linalg.svd(c, full_matrices=False)[2][0]  # the overlap's principal direction
+    t = c @ axis
+    blk = np.searchsorted(np.quantile(t, np.linspace(0.0, 1.0, blocks + 1)[1:-1]), t)
+    fit = _fit_roll(y, A[:, 3], B[:, 3], extra, blk, degree=degree, lo=lo, hi=hi, n_blocks=blocks, s1=s1, s2=s2)
+    good = bool(np.isfinite(fit["sigma"]) and fit["sigma"] > 0)
+    return {**out, "roll": fit["roll"] if good else float("nan"), "sigma": fit["sigma"] if good else float("nan"),
+            "observable": good, "rms": fit["rms"]}
