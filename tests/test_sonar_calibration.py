@@ -134,15 +134,17 @@ def surveys():
 def _check_mounting(values, sigma, observable, tol_sigma=3.0):
     """Lever arm within 5 cm, pitch, yaw and roll within 0.2 deg, all within 3 sigma. The roll
     comes from the intensities: on these surveys the outer lines' swaths overlap (lines 20 m apart,
-    24 m range), so cells seen by starboard on one line and port on another make the roll
-    observable to ~0.15 deg (roll_from_overlap) where the beam-pattern ratio alone gave ~1 deg."""
+    24 m range) and the two surveys see the same seabed at two altitudes, so cells seen on two
+    passes make the roll observable to ~0.05 deg (roll_from_overlap) where the beam-pattern ratio
+    alone gave ~1 deg."""
     truth = dict(zip(C.MOUNTING_NAMES, np.concatenate([TRUE.lever_arm_frd, TRUE.rpy_rad])))
     assert {k for k, v in observable.items() if v} == {"lever_x", "lever_y", "lever_z", "roll", "pitch", "yaw"}
     for k in ("lever_x", "lever_y", "lever_z", "roll", "pitch", "yaw"):
         err = values[k] - truth[k]
         assert abs(err) < (0.05 if k.startswith("lever") else np.radians(0.2)), (k, err)
-        assert abs(err) < tol_sigma * sigma[k] + 0.005, (k, err, sigma[k])  # + 5 mm / 0.3 deg for model error
-    assert np.radians(0.03) < sigma["roll"] < np.radians(0.3)
+        slack = 0.005 if k.startswith("lever") else np.radians(0.05)  # model error: 5 mm / 0.05 deg
+        assert abs(err) < tol_sigma * sigma[k] + slack, (k, err, sigma[k])
+    assert np.radians(0.02) < sigma["roll"] < np.radians(0.15)
 
 
 def test_mounting_recovered_from_detections(surveys):
@@ -285,6 +287,10 @@ def test_roll_from_overlap():
     # calibrate_surveys' combined estimate: here the overlap alone is observable
     comb = C._roll_from_intensity("intensity", [(s.pings, s.truth.poses)], start, bathy, [None])
     assert comb["method"] == "overlap" and comb["roll"] == pytest.approx(out["roll"], abs=1e-12)
+    # opposite-channel pairs only: the outer lines' narrow strip, seen from both sides at nearly
+    # the same depression, cannot separate the beam pattern from the roll: flagged, not a number
+    cross = C.roll_from_overlap([(s.pings, s.truth.poses)], start, bathy, same_side=False)
+    assert cross["n_cells_both_sides"] == out["n_cells_both_sides"] and not cross["observable"] and np.isnan(cross["roll"])
     one = _rolling_survey(0.4, 0.0, n_lines=1, length=20.0)
     got = C.roll_from_overlap([(one.pings, one.truth.poses)], start, one.truth.seabed.bathymetry)
     assert not got["observable"] and got["n_cells"] == 0 and np.isnan(got["roll"])
@@ -305,3 +311,31 @@ def test_roll_from_overlap_monte_carlo():
     err = np.degrees(np.array(rolls) - TRUE.rpy_rad[0])
     assert abs(err.mean()) < 0.1 and np.max(np.abs(err)) < 0.2, err
     assert np.std(err, ddof=1) < 1.5 * np.degrees(np.mean(sigmas)), (err, np.degrees(sigmas))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_cell_pair_helpers_match_brute_force(seed):
+    """The pair enumerations of roll_from_overlap against double loops: every pair of a cell
+    (i != j, far enough apart in time) once when uncapped; capped, only valid pairs, at most the
+    cap per cell."""
+    rng = np.random.default_rng(seed)
+    key = rng.integers(-3, 4, 60) * (1 << 33) + rng.integers(-2, 3, 60)
+    t = rng.uniform(0.0, 100.0, 60)
+    i, j = C._pairs_within(key, t, 10.0, 10**9, np.random.default_rng(0))
+    got = sorted((min(a, b), max(a, b)) for a, b in zip(i, j))
+    want = sorted((a, b) for a in range(60) for b in range(a + 1, 60) if key[a] == key[b] and abs(t[a] - t[b]) > 10.0)
+    assert got == want
+    i, j = C._pairs_within(key, t, 10.0, 3, np.random.default_rng(1))
+    assert np.all(key[i] == key[j]) and np.all(i != j) and np.all(np.abs(t[i] - t[j]) > 10.0)
+    assert np.max(np.unique(key[i], return_counts=True)[1], initial=0) <= 3
+    ks, kp = key[:30], key[30:]
+    i, j, n = C._cell_pairs(ks, kp, 10**9, np.random.default_rng(0))
+    assert sorted(zip(i, j)) == sorted((a, b) for a in range(30) for b in range(30) if ks[a] == kp[b])
+    assert n == np.intersect1d(ks, kp).size
+    i, j, _ = C._cell_pairs(ks, kp, 2, np.random.default_rng(1))
+    assert np.all(ks[i] == kp[j]) and np.max(np.unique(ks[i], return_counts=True)[1], initial=0) <= 2
+
+
+def test_calibrate_surveys_rejects_unknown_roll_method():
+    with pytest.raises(ValueError, match="roll: one of"):
+        C.calibrate_surveys([], 10.0, roll="ratio")

@@ -570,10 +570,13 @@ def calibrate_surveys(
     stands ``height_m`` (default ``radius_m``) above the seabed.  ``progress`` (optional) is
     called with a short message per stage.  Returns the dict of :func:`calibrate_mounting` plus
     ``targets_used``, ``targets_dropped`` (position -> reason), ``landmarks_per_survey``,
-    ``target_mean_sq_residual`` and ``rounds``."""
+    ``target_mean_sq_residual``, ``rounds`` and ``roll_from_intensity`` (:func:`_roll_from_intensity`;
+    None with ``roll="keep"``)."""
     from jaxslam.sonar import maps as maps_mod
     from jaxslam.sonar import mosaic, swath
 
+    if roll not in ROLL_METHODS:
+        raise ValueError(f"roll: one of {ROLL_METHODS}, got {roll!r}")
     if not surveys:
         raise ValueError("sonar mounting calibration: no survey given")
     height = float(radius_m if height_m is None else height_m)
@@ -593,8 +596,6 @@ def calibrate_surveys(
     current = initial
     say = progress or (lambda msg: None)
     roll_info = None
-    if roll not in ROLL_METHODS:
-        raise ValueError(f"roll: one of {ROLL_METHODS}, got {roll!r}")
     for rnd in range(rounds):
         if roll != "keep" and rnd == rounds - 1:
             # with the lever arm, pitch and yaw of the previous round (the depressions depend on them)
@@ -700,11 +701,12 @@ def _channel_bins(pings, poses: PingPoses, mounting: SonarMounting, seabed, firs
     depression, rad, NaN where the bin has no seabed return), ``cos_psi`` (Lambert incidence on
     the seabed's profile in the beam plane), ``r`` (bin-centre slant range, m) and ``points``
     (P, n_bins, 3) NED; ``phi`` (P,) is the sonar ``y`` axis below horizontal (rad)."""
+    from jaxslam.sonar.swath import _check_pings, track_bottom
+
+    _check_pings(pings)  # positive finite slant ranges, finite intensities (else InputError)
     P = np.asarray(poses.p_ned, np.float64)
     R = np.asarray(poses.R_ned_frd, np.float64)
     if first_return_m is None:
-        from jaxslam.sonar.swath import track_bottom
-
         first_return_m = track_bottom(pings).first_return_m
     fr = np.asarray(first_return_m, np.float64)
     rpy0 = np.array([0.0, mounting.rpy_rad[1], mounting.rpy_rad[2]], np.float64)
@@ -771,7 +773,8 @@ def _fit_roll(y, a_s, a_p, extra, block, *, degree: int, lo: float, hi: float, n
     column-scaled design), bounded 1-D minimisation over ``rho``; two rounds of a 3-MAD trim
     (targets, shadows). 1-sigma: delete-a-block jackknife over the ``block`` labels (the
     residuals are correlated within a block; per-sample least-squares errors would be too
-    small). Returns ``{"roll", "sigma", "rms", "n_used"}`` (rad)."""
+    small); each replicate searches ``rho +- 3 deg`` about the full fit. A fit or a replicate on
+    its search bound (``rho`` not determined: ``L`` absorbs it) gives sigma NaN. Returns ``{"roll", "sigma", "rms", "n_used"}`` (rad)."""
     from scipy.optimize import minimize_scalar
 
     mid, sc = 0.5 * (lo + hi), 0.5 * (hi - lo)
@@ -820,6 +823,9 @@ def _fit_roll(y, a_s, a_p, extra, block, *, degree: int, lo: float, hi: float, n
     jk = np.array([solve(sel & (block != k), rho) for k in range(n_blocks) if np.any(sel & (block == k))])
     nb = jk.size
     sigma = float(np.sqrt((nb - 1) / nb * np.sum((jk - jk.mean()) ** 2))) if nb > 1 else float("nan")
+    edge = np.radians(15.0) - 1e-4
+    if abs(rho) > edge or np.any(np.abs(jk - rho) > np.radians(3.0) - 1e-4):
+        sigma = float("nan")  # a minimum on a search bound: rho is not determined by these data
     _, res = sse(rho, rows(sel))
     return {"roll": rho, "sigma": sigma, "rms": float(np.sqrt(np.mean(res**2))), "n_used": int(sel.sum())}
 
@@ -888,7 +894,8 @@ def roll_from_beam_pattern(
 
 def _cell_pairs(key_s: np.ndarray, key_p: np.ndarray, max_per_cell: int, rng: np.random.Generator):
     """Index pairs ``(i, j)`` with ``key_s[i] == key_p[j]`` (every starboard observation of a cell
-    with every port one, at most ``max_per_cell`` pairs per cell, drawn at random beyond that)."""
+    with every port one, at most ``max_per_cell`` pairs per cell, drawn at random with
+    replacement beyond that)."""
     os_, op = np.argsort(key_s, kind="stable"), np.argsort(key_p, kind="stable")
     ks, kp = key_s[os_], key_p[op]
     cells = np.intersect1d(ks, kp)
@@ -910,7 +917,8 @@ def _cell_pairs(key_s: np.ndarray, key_p: np.ndarray, max_per_cell: int, rng: np
 
 def _pairs_within(key: np.ndarray, apart: np.ndarray, min_apart: float, max_per_cell: int, rng: np.random.Generator):
     """Index pairs ``(i, j)``, ``i != j``, with ``key[i] == key[j]`` and ``|apart[i] - apart[j]| >
-    min_apart``: of each cell's ``n (n - 1) / 2`` pairs all, or ``max_per_cell`` drawn at random."""
+    min_apart``: of each cell's ``n (n - 1) / 2`` pairs all, or ``max_per_cell`` drawn at random
+    (with replacement) and then filtered by ``min_apart``, so a crowded cell keeps fewer."""
     o = np.argsort(key, kind="stable")
     ks = key[o]
     cells, start, n = np.unique(ks, return_index=True, return_counts=True)
@@ -948,8 +956,9 @@ def roll_from_overlap(
     """The mounting roll from seabed cells seen on several passes (the side-scan analogue of the
     multibeam patch test, where the roll is read from the same seabed seen from different lines).
 
-    ``surveys``: ``[(pings, poses), ...]`` (one or several surveys: cells are matched across all
-    of them); ``first_returns``: their first returns (:func:`jaxslam.sonar.swath.track_bottom`),
+    ``surveys``: ``[(pings, poses), ...]`` (one or several surveys on one NED origin: cells are
+    matched across all of them; bins of different surveys always count as different passes);
+    ``first_returns``: their first returns (:func:`jaxslam.sonar.swath.track_bottom`),
     default tracked here. Each ping's channels are binned and georeferenced with zero roll
     (:func:`_channel_bins`); every bin falls in a ``cell_m`` NED grid cell. A bin of channel
     ``s`` (+1 starboard, -1 port) sees its cell at beam angle ``a - s rho`` (the mounting roll
@@ -970,7 +979,7 @@ def roll_from_overlap(
     more than ``min_apart_s`` apart in time are paired (other passes; the same pass sees a cell at
     nearly the same angle), at most ``max_pairs_per_cell`` per cell (drawn at random beyond);
     ``same_side=False`` pairs opposite channels only. Fitted by :func:`_fit_roll`, jackknifed over
-    ``blocks`` spatial blocks (quantiles of the cells along the overlap's principal axis). The
+    ``blocks`` spatial blocks (quantiles of the pairs' cells along the overlap's principal axis). The
     misregistration ``cell_m`` allows (and any navigation error) leaves texture in ``y``, small
     against the speckle for texture scales above ~1 m.
 
@@ -1015,9 +1024,11 @@ def roll_from_overlap(
         n_cells = np.unique(key(A)).size
         n_cross = int(np.unique(key(A[s1 != s2])).size)
     else:
-        i, j, n_cells = _cell_pairs(key(S), key(Q), max_pairs_per_cell, rng)
+        i, j, _ = _cell_pairs(key(S), key(Q), max_pairs_per_cell, rng)
+        keep = np.abs(S[i, 7] - Q[j, 7]) > min_apart_s
+        i, j = i[keep], j[keep]
         A, B, s1, s2 = S[i], Q[j], 1.0, -1.0
-        n_cross = n_cells
+        n_cells = n_cross = np.unique(key(A)).size
     out = {"n_cells": int(n_cells), "n_cells_both_sides": n_cross, "n_pairs": int(i.size)}
     if n_cells < min_cells:
         return {**out, "roll": float("nan"), "sigma": float("nan"), "observable": False, "rms": float("nan")}
