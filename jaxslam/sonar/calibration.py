@@ -56,6 +56,7 @@ information of the mounting (targets marginalised): the combinations the data ca
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Optional, Union
 
 import jax
@@ -765,6 +766,10 @@ def _channel_bins(pings, poses: PingPoses, mounting: SonarMounting, seabed, firs
     return bins, phi
 
 
+_ROLL_SEARCH = math.radians(15.0)  # |rho| searched by _fit_roll
+_JACKKNIFE_SEARCH = math.radians(3.0)  # each jackknife replicate: rho of the full fit +- this
+
+
 def _fit_roll(y, a_s, a_p, extra, block, *, degree: int, lo: float, hi: float, n_blocks: int, s1=1.0, s2=-1.0) -> dict:
     """``rho`` in ``y = b0 (s1 - s2) / 2 + extra @ k + L(a_s - s1 rho) - L(a_p - s2 rho)`` (``s1``,
     ``s2``: +1 starboard, -1 port, per row or scalars; default a starboard-port ratio) with ``L`` a
@@ -807,8 +812,8 @@ def _fit_roll(y, a_s, a_p, extra, block, *, degree: int, lo: float, hi: float, n
         return a_s[sel], a_p[sel], extra[sel], y[sel], s1[sel], s2[sel], gain[sel]
 
     def solve(sel, around=None):
-        b = np.radians(15.0)
-        lo_b, hi_b = (-b, b) if around is None else (around - np.radians(3.0), around + np.radians(3.0))
+        c, h = (0.0, _ROLL_SEARCH) if around is None else (around, _JACKKNIFE_SEARCH)
+        lo_b, hi_b = c - h, c + h
         d = rows(sel)
         return float(minimize_scalar(lambda q: sse(q, d)[0], bounds=(lo_b, hi_b), method="bounded", options={"xatol": 1e-7}).x)
 
@@ -823,8 +828,7 @@ def _fit_roll(y, a_s, a_p, extra, block, *, degree: int, lo: float, hi: float, n
     jk = np.array([solve(sel & (block != k), rho) for k in range(n_blocks) if np.any(sel & (block == k))])
     nb = jk.size
     sigma = float(np.sqrt((nb - 1) / nb * np.sum((jk - jk.mean()) ** 2))) if nb > 1 else float("nan")
-    edge = np.radians(15.0) - 1e-4
-    if abs(rho) > edge or np.any(np.abs(jk - rho) > np.radians(3.0) - 1e-4):
+    if abs(rho) > _ROLL_SEARCH - 1e-4 or np.any(np.abs(jk - rho) > _JACKKNIFE_SEARCH - 1e-4):
         sigma = float("nan")  # a minimum on a search bound: rho is not determined by these data
     _, res = sse(rho, rows(sel))
     return {"roll": rho, "sigma": sigma, "rms": float(np.sqrt(np.mean(res**2))), "n_used": int(sel.sum())}
@@ -1018,17 +1022,19 @@ def roll_from_overlap(
     rng = np.random.default_rng(0)
     if same_side:
         X = np.concatenate([S, Q])
+        kx = key(X)
         sg = np.r_[np.ones(S.shape[0]), -np.ones(Q.shape[0])]
-        i, j = _pairs_within(key(X), X[:, 7], min_apart_s, max_pairs_per_cell, rng)
+        i, j = _pairs_within(kx, X[:, 7], min_apart_s, max_pairs_per_cell, rng)
         A, B, s1, s2 = X[i], X[j], sg[i], sg[j]
-        n_cells = np.unique(key(A)).size
-        n_cross = int(np.unique(key(A[s1 != s2])).size)
+        n_cells = np.unique(kx[i]).size
+        n_cross = int(np.unique(kx[i][s1 != s2]).size)
     else:
-        i, j, _ = _cell_pairs(key(S), key(Q), max_pairs_per_cell, rng)
+        ks = key(S)
+        i, j, _ = _cell_pairs(ks, key(Q), max_pairs_per_cell, rng)
         keep = np.abs(S[i, 7] - Q[j, 7]) > min_apart_s
         i, j = i[keep], j[keep]
         A, B, s1, s2 = S[i], Q[j], 1.0, -1.0
-        n_cells = n_cross = np.unique(key(A)).size
+        n_cells = n_cross = np.unique(ks[i]).size
     out = {"n_cells": int(n_cells), "n_cells_both_sides": n_cross, "n_pairs": int(i.size)}
     if n_cells < min_cells:
         return {**out, "roll": float("nan"), "sigma": float("nan"), "observable": False, "rms": float("nan")}
