@@ -7,7 +7,8 @@ For each backend (GTSAM's default tangent form and the manifold form) it times
 
 * GTSAM: a Python loop calling ``integrateMeasurement`` (``PreintegratedImuMeasurements[Tangent]`` /
   ``PreintegratedImuMeasurementsManifold``), covariance included;
-* jaxslam, jitted, after compilation (compile time reported separately): one interval holding all
+* jaxslam, jitted with the library's compile options for preintegration
+  (`jaxslam.runtime.LEGACY_FUSION_EMITTERS`), after compilation (compile time reported separately): one interval holding all
   samples, and the same samples as 200-sample intervals in one vmapped call (a smoother's
   workload: 1 s keyframes at 200 Hz), for the ``factored`` (default) and ``stepwise`` algorithms;
 
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxslam  # noqa: F401  (float64)
+from jaxslam import runtime
 from jaxslam.smoother.preintegration import (
     ManifoldPreintegration,
     PreintegrationParams,
@@ -34,6 +36,8 @@ from jaxslam.smoother.preintegration import (
 )
 
 DT = 0.005
+# the library's compile options for its preintegration executables (`jaxslam.runtime`)
+OPTIONS = runtime.LEGACY_FUSION_EMITTERS
 SIG_A, SIG_G, SIG_I = (0.01**2) * np.eye(3), (1e-3) ** 2 * np.eye(3), (1e-4) ** 2 * np.eye(3)
 
 
@@ -96,7 +100,8 @@ def main() -> None:
         print(f"\n[{name}] GTSAM Python loop: {t_gtsam:.3f} s ({t_gtsam / n * 1e6:.2f} us/sample)")
 
         for algorithm in ("factored", "stepwise"):
-            single = jax.jit(lambda a, w, h, alg=algorithm: cls.integrate(params, bias, a, w, h, algorithm=alg))
+            single = jax.jit(lambda a, w, h, alg=algorithm: cls.integrate(params, bias, a, w, h, algorithm=alg),
+                             compiler_options=OPTIONS)
             t0 = time.perf_counter()
             out = jax.block_until_ready(single(acc, gyro, dt))
             t_compile = time.perf_counter() - t0
@@ -107,7 +112,8 @@ def main() -> None:
                   f"GTSAM/jaxslam = {t_gtsam / t_run:6.1f}x   max rel. diff {err:.1e}")  # fmt: skip
 
             run = lambda p, b, a, w, h, m, alg=algorithm: cls.integrate(p, b, a, w, h, m, algorithm=alg)  # noqa: E731
-            batched = jax.jit(lambda a, w, h, m: integrate_intervals(run, params, jnp.asarray(biases), a, w, h, m))
+            batched = jax.jit(lambda a, w, h, m: integrate_intervals(run, params, jnp.asarray(biases), a, w, h, m),
+                              compiler_options=OPTIONS)
             t0 = time.perf_counter()
             jax.block_until_ready(batched(acc_b, gyro_b, dt_b, mask_b))
             t_compile = time.perf_counter() - t0

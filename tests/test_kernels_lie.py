@@ -129,3 +129,27 @@ def test_gradients_finite_at_zero_and_near_pi():
     A = K.se3_exp_batch(jnp.asarray(_twists(np.random.default_rng(0), 4)))
     gb = jax.jit(jax.grad(lambda a: jnp.sum(K.between_log(a, a))))(A)
     assert np.all(np.isfinite(np.asarray(gb)))
+
+
+def test_sincos_against_numpy():
+    """`kernels.sincos` (vectorised Cody-Waite + Taylor) within 2.3e-16 absolute of numpy on
+    |x| <= 1e4 (dense grid, random points, the quadrant boundaries k pi/2 and their neighbours);
+    near the zeros of sin the error is relative (the reduction keeps the digits of x - k pi)."""
+    rng = np.random.default_rng(3)
+    k = np.arange(-40, 41)
+    edges = np.concatenate([k * np.pi / 2, np.nextafter(k * np.pi / 2, np.inf), np.nextafter(k * np.pi / 2, -np.inf)])
+    x = np.concatenate([np.linspace(-30.0, 30.0, 400_001), rng.uniform(-1e4, 1e4, 200_000), edges,
+                        [0.0, -0.0, 1e-300, 5e-324, 1e-8, np.pi - 1e-9]])  # fmt: skip
+    s, c = (np.asarray(v) for v in jax.jit(K.sincos)(jnp.asarray(x)))
+    s_ref, c_ref = K.reference_sincos(x)
+    assert np.max(np.abs(s - s_ref)) <= 2.3e-16
+    assert np.max(np.abs(c - c_ref)) <= 2.3e-16
+    small = np.abs(s_ref) < 1e-3  # near k pi: relative accuracy of sin
+    assert np.max(np.abs(s - s_ref)[small] / np.maximum(np.abs(s_ref[small]), 1e-300)) < 1e-13
+    assert s[-4] == 1e-300 and c[-6] == 1.0 and s[-2] == 1e-8  # tiny arguments exact
+    # derivatives through the arithmetic: d sin = cos, d cos = -sin
+    xg = jnp.asarray(rng.uniform(-20.0, 20.0, 1000))
+    ds = jax.vmap(jax.grad(lambda v: K.sincos(v)[0]))(xg)
+    dc = jax.vmap(jax.grad(lambda v: K.sincos(v)[1]))(xg)
+    np.testing.assert_allclose(np.asarray(ds), np.cos(np.asarray(xg)), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(dc), -np.sin(np.asarray(xg)), rtol=0, atol=1e-15)

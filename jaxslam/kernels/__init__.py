@@ -4,6 +4,8 @@ Batched Lie maps on ``(N, ...)`` arrays (`_lie`); see `jaxslam.lie` for the sing
 Fused sigma-point propagation of the UKF-M (`_sigma`), tested against `reference_propagate`.
 Component-wise (fusion-friendly, any batch shape) strapdown INS step and NED-left retraction
 pair (`_ins`, used by `jaxslam.models.ins`), tested against the matrix forms.
+Vectorised float64 ``sin`` / ``cos`` (`_trig`, used by the preintegration's SO(3) series),
+tested against numpy.
 """
 
 from jaxslam.kernels._lie import (
@@ -23,6 +25,7 @@ from jaxslam.kernels._sigma import (
     sigma_offsets,
     spread_covariance,
 )
+from jaxslam.kernels._trig import reference_sincos, sincos
 
 __all__ = [
     "fused_propagate",
@@ -38,4 +41,6 @@ __all__ = [
     "se3_compose_batch",
     "se3_inverse_batch",
     "between_log",
+    "sincos",
+    "reference_sincos",
 ]

@@ -50,6 +50,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
+from jaxslam.kernels._trig import sincos
 from jaxslam.smoother._preint_params import PreintegrationParams
 
 # ------------------------------------------------------------------------------ SoA helpers
@@ -115,12 +116,14 @@ def _coeffs(x: Array) -> tuple[Array, Array, Array, Array, Array]:
     ``C = (t - sin t)/t^3``, ``D = 1/t^2 - cot(t/2)/(2t)`` (the ``[w]x^2`` coefficient of
     ``J_r^-1``) and ``dD = dD/dx``.  Taylor series for ``x < 1e-2`` (truncation < 1e-19 relative;
     the closed forms lose accuracy by cancellation at small angles), double ``where`` so the
-    gradients stay finite at zero."""
+    gradients stay finite at zero.  One `jaxslam.kernels.sincos` of the half angle serves all
+    (``sin t = 2 sin(t/2) cos(t/2)``): XLA:CPU's own float64 ``sin``/``cos`` run element by
+    element, ~8x slower than this vectorised one."""
     small = x < 1e-2
     x2 = jnp.where(small, 1.0, x)
     t = jnp.sqrt(x2)
-    s, half = jnp.sin(t), jnp.sin(0.5 * t)
-    ch = jnp.cos(0.5 * t)
+    half, ch = sincos(0.5 * t)
+    s = 2.0 * half * ch
     cot_h = ch / half
     A = jnp.where(small, 1 - x / 6 + x**2 / 120 - x**3 / 5040 + x**4 / 362880 - x**5 / 39916800, s / t)
     B = jnp.where(

@@ -139,12 +139,17 @@ def scan_integrate(
     return steps if keep_steps else final
 
 
-@eqx.filter_jit
-def _run_jit(backend, factored, params, bias_hat, acc, gyro, dt, mask, cov_dim, algorithm, unroll, keep_steps, chunk):
+def _run(backend, factored, params, bias_hat, acc, gyro, dt, mask, cov_dim, algorithm, unroll, keep_steps, chunk):
     if algorithm == "factored":
         fields, P = factored(params, bias_hat, acc, gyro, dt, mask, cov_dim, chunk)
         return backend(**fields), P
     return scan_integrate(backend, params, bias_hat, acc, gyro, dt, mask, cov_dim, keep_steps, unroll)
+
+
+# No compile options here: JAX refuses them on a jit nested in another (and `integrate` is mostly
+# traced inside the callers' jits); the top-level preintegration jits take
+# `jaxslam.runtime.LEGACY_FUSION_EMITTERS` themselves.
+_run_jit = eqx.filter_jit(_run)
 
 
 def run(backend, factored, params, bias_hat, acc, gyro, dt, mask, cov_dim, algorithm, unroll, keep_steps=False,

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxslam import runtime
 from jaxslam.lie import se3
 from jaxslam.smoother import imu_factors
 from jaxslam.smoother.graph import POSE3, FactorData, FactorKind, Factors, Graph, Values, vector
@@ -211,7 +212,7 @@ VECTOR_PRIOR_6 = FactorKind("prior_r6", (BIAS,), 6, _vector_prior_residual)
 """GTSAM ``PriorFactor<imuBias::ConstantBias>``: ``b - z`` (order ``[b_a, b_g]``)."""
 
 
-@jax.jit
+@jax.jit(compiler_options=runtime.LEGACY_FUSION_EMITTERS)  # see jaxslam.runtime
 def _integrate(pparams, bias_hat, acc, gyro, dt, mask):
     return integrate_intervals(TangentPreintegration.integrate, pparams, bias_hat, acc, gyro, dt, mask)
 

@@ -60,7 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslam import geodesy
+from jaxslam import geodesy, runtime
 from jaxslam.config import Config
 from jaxslam.filters.eskf import FilterState
 from jaxslam.lie import se3, slerp, so3
@@ -124,7 +124,7 @@ MARGINAL_PRIOR = FactorKind("marginal_prior", (POSE3, VEL, BIAS), 15, _marginal_
 with its square-root information as the noise; ``d0 = 0`` is `NAV_PRIOR`."""
 
 
-@jax.jit
+@jax.jit(compiler_options=runtime.LEGACY_FUSION_EMITTERS)  # see jaxslam.runtime
 def _integrate(pparams, bias_hat, acc, gyro, dt, mask):
     return integrate_intervals(TangentPreintegration.integrate, pparams, bias_hat, acc, gyro, dt, mask)
 
