@@ -8,9 +8,10 @@ For each backend (GTSAM's default tangent form and the manifold form) it times
 * GTSAM: a Python loop calling ``integrateMeasurement`` (``PreintegratedImuMeasurements[Tangent]`` /
   ``PreintegratedImuMeasurementsManifold``), covariance included;
 * jaxslam, jitted with the library's compile options for preintegration
-  (`jaxslam.runtime.LEGACY_FUSION_EMITTERS`), after compilation (compile time reported separately): one interval holding all
-  samples, and the same samples as 200-sample intervals in one vmapped call (a smoother's
-  workload: 1 s keyframes at 200 Hz), for the ``factored`` (default) and ``stepwise`` algorithms;
+  (`jaxslam.runtime.LEGACY_FUSION_EMITTERS`), after compilation (compile time reported
+  separately): one interval holding all samples, and the same samples as 200-sample intervals
+  in one vmapped call (a smoother's workload: 1 s keyframes at 200 Hz), for the ``factored``
+  (default) and ``stepwise`` algorithms;
 
 and prints seconds, ratios (GTSAM time / jaxslam time) and the relative difference of the results
 (deltas and covariance) as a sanity check.  Timings are the median of ``--repeat`` runs.
