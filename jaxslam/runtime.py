@@ -55,7 +55,7 @@ NO_YNN_FUSIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 # nested jit, so `TangentPreintegration.integrate`'s own jit, mostly traced inside the callers'
 # jits, has none): XLA:CPU's older elemental loop emitters instead of its MLIR fusion emitters.
 # On the factored preintegration's wide SoA loop fusions they are 1.1-1.5x faster (10^5 samples,
-# interleaved in one process, 2026-12-24: tangent 78 -> 54 ms, manifold 38 -> 32 ms; 500
+# interleaved in one process, 2026-12-24: tangent 78 -> 54 ms, manifold 38 -> 32 ms; 2500
 # intervals of 40: 93 -> 69 ms), with bit-identical results. Not process-wide: the ESKF's
 # forward objective was ~1.5x slower with it (bench_tuning, 120 s mission, same day).
 LEGACY_FUSION_EMITTERS = {"xla_cpu_use_fusion_emitters": False}

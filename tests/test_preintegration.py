@@ -407,6 +407,40 @@ def test_vmap_intervals_with_mask(backend):
             assert rel(batch.covariance[1], one.covariance) < 1e-12
 
 
+def test_smoother_jit_options_and_kept_intermediates():
+    """The smoothers' preintegration jit (`ins_gnss._integrate`, the same as `mission._integrate`)
+    is compiled with `runtime.LEGACY_FUSION_EMITTERS`: this jaxlib accepts the option and the
+    results are bit-identical to XLA's default emitters.  The tangent chunk's kept intermediates
+    (`_preint_factored._keep`) survive XLA's simplifier as array divisions under ``vmap`` too (a
+    divisor broadcast from a scalar was rewritten into a multiply, the barrier gone)."""
+    import re
+
+    from jaxslam import runtime
+    from jaxslam.smoother import ins_gnss
+
+    rng = np.random.default_rng(11)
+    K, N = 6, 50
+    params = _jax_params(False, None, None)
+    acc = np.array([0.0, 0.0, -9.81]) + rng.normal(size=(K, N, 3))
+    gyro = 0.5 * rng.normal(size=(K, N, 3))
+    dt = np.full((K, N), 0.005)
+    mask = np.ones((K, N), bool)
+    mask[2, 30:] = False
+    biases = 0.02 * rng.normal(size=(K, 6))
+
+    def f(a, g, h, m):
+        return integrate_intervals(TangentPreintegration.integrate, params, biases, a, g, h, m).covariance
+
+    plain = jax.jit(f).lower(acc, gyro, dt, mask).compile()
+    legacy = jax.jit(f, compiler_options=runtime.LEGACY_FUSION_EMITTERS).lower(acc, gyro, dt, mask).compile()
+    P = np.asarray(plain(acc, gyro, dt, mask))
+    np.testing.assert_array_equal(np.asarray(legacy(acc, gyro, dt, mask)), P)
+    ours = ins_gnss._integrate(params, jnp.asarray(biases), acc, gyro, dt, mask)
+    np.testing.assert_array_equal(np.asarray(ours.covariance), P)
+    big_divides = re.findall(r"= f64\[\d+(?:,\d+){2,}\]\{[^}]*\} divide\(", legacy.as_text())
+    assert len(big_divides) >= 5  # R, Jr, Jri, A00, A20, Z, ... kept (none survived before the fix)
+
+
 def test_gradients_finite_and_correct():
     """Gradients through both algorithms (with NaN padding masked out) are finite and equal
     central differences; the two algorithms give the same gradient."""

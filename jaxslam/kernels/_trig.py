@@ -7,16 +7,19 @@ were a tenth of the tangent form's time. `sincos` is the textbook method written
 arithmetic, so XLA fuses and vectorises it (~4.5 ns per element for both, 2026-12-24):
 
 * Cody-Waite reduction ``r = x - k pi/2``, ``k = round(2 x / pi)``, with ``pi/2`` split in three
-  parts (``_P1``, ``_P2`` hold 32 significant bits each, so ``k _P1`` and ``k _P2`` are exact for
-  ``|k| < 2^21``; ``_P3`` the rest), hence ``|r| <= pi/4`` to ~1 ulp for ``|x| < ~1e6``;
+  parts (``_P1``, ``_P2`` hold at most 32 significant bits, so ``k _P1`` and ``k _P2`` are exact
+  for ``|k| < 2^21``; ``_P3`` the rest), hence ``|r| <= pi/4`` to ~1 ulp for ``|x| < ~3e6``;
 * the Taylor series of ``sin r`` to ``r^17`` and of ``cos r`` to ``r^18`` (the first omitted
   terms are below ``1e-19`` at ``|r| = pi/4``), by Horner in ``r^2``;
 * the quadrant ``k mod 4`` swaps and signs the two.
 
 Accuracy (``tests/test_kernels_lie.py``): within 2.3e-16 absolute of ``numpy`` on
 ``|x| <= 1e4``; the derivative (JAX differentiates the arithmetic; ``k`` is piecewise constant)
-agrees with ``cos`` / ``-sin`` to the same order.  Beyond ``|x| ~ 1e6`` the reduction loses
-digits (numpy's does not): the callers here pass half rotation angles.
+agrees with ``cos`` / ``-sin`` to the same order.  Limits: beyond ``|x| ~ 3e6`` the reduction
+may lose digits (under ``jit`` LLVM contracts ``x - k _P1`` into an FMA, which keeps ~1e-16 to
+``|x| ~ 1e16``; numpy's reduction is exact everywhere) and past ``~1e16`` the result is
+meaningless (not even bounded); ``sin(-0.0)`` is ``+0.0``; ``inf`` and NaN give NaN as numpy
+does.  The callers here pass half rotation angles.
 """
 
 from __future__ import annotations

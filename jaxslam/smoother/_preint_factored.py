@@ -172,15 +172,16 @@ def _so3_mats(theta: Array) -> tuple[Array, Array, Array, Array]:
     return R, Jr, Jri, (x, D, dD)
 
 
-def _materialiser(x: Array):
-    """``keep(y) = y / one`` with ``one`` a runtime 1.0 derived from ``x`` (finite): exact, and
-    since a division is "expensive" to XLA's fusion pass and cannot be folded, ``y`` is
-    computed once and stored instead of being recomputed inside every consumer fusion (XLA
-    duplicates cheap elementwise producers, such as the SO(3) matrices' entries, into each of
-    their consumers; here that multiplied the per-sample work: tangent chunk 1.3-1.6x faster
-    with the marked intermediates kept, 10^5 samples, 2026-12-24)."""
-    one = 1.0 + 0.0 * x
-    return lambda y: y / one
+def _keep(y: Array) -> Array:
+    """``y / (1 + 0 y)``: exactly ``y`` (finite ``y``), but computed once and stored instead of
+    recomputed inside every consumer fusion.  XLA's fusion pass duplicates cheap elementwise
+    producers (such as the SO(3) matrices' entries) into each of their consumers and does not
+    duplicate a division, which it cannot fold here (``0 y`` is not folded for floats; a
+    divisor broadcast from a scalar would be: XLA rewrites ``y / broadcast(c)`` as
+    ``y * broadcast(1 / c)`` and the barrier would be gone under ``vmap``).  Tangent chunk
+    1.4-2x faster with the marked intermediates kept (10^5 samples, interleaved in one
+    process, 2026-12-24), bit-identical."""
+    return y / (1.0 + 0.0 * y)
 
 
 def _scan_packed(body, init: Array, xs: Array, reverse: bool = False) -> tuple[Array, Array]:
@@ -435,21 +436,20 @@ def _tangent_chunk(params, start, a, w, dt, da_dw, cov_dim):
     th, t_k = traj.T[:3], traj.T[3]
     T = final[9]
     tau = T - (t_k + dt)
-    keep = _materialiser(T)
 
     R, Jr, Jri, (_, D, dD) = _so3_mats(th)
-    R, Jr, Jri, D, dD = keep(R), keep(Jr), keep(Jri), keep(D), keep(dD)
+    R, Jr, Jri, D, dD = _keep(R), _keep(Jr), _keep(Jri), _keep(D), _keep(dD)
     # A00 = I + dt d(J_r^-1(theta) w)/dtheta with
     # d/dtheta = -[w]x/2 + D((theta.w) I + theta w^T - 2 w theta^T) + 2 dD (theta x (theta x w)) theta^T
     tw = _dot(th, w)
     dwt = (-0.5 * _skew(w) + D * (tw * _eye_like(tw) + _outer(th, w) - 2.0 * _outer(w, th))
            + 2.0 * dD * _outer(_cross(th, _cross(th, w)), th))  # fmt: skip
-    A00 = keep(_eye_like(dt) + dt * dwt)
-    A20 = keep(dt * (-_mm(_mm(R, _skew(a)), Jr)))  # d(R a)/dtheta dt
+    A00 = _keep(_eye_like(dt) + dt * dwt)
+    A20 = _keep(dt * (-_mm(_mm(R, _skew(a)), Jr)))  # d(R a)/dtheta dt
     A10 = 0.5 * dt * A20
     cvec = jnp.concatenate([jnp.zeros_like(A20), A10 + tau * A20, A20], axis=0)  # (9, 3, N)
     Z_end = jnp.concatenate([jnp.eye(3), jnp.zeros((6, 3))], axis=0)
-    Z_next = keep(_backward_affine(A00, cvec, Z_end))  # Z_{k+1}: (9, 3, N)
+    Z_next = _keep(_backward_affine(A00, cvec, Z_end))  # Z_{k+1}: (9, 3, N)
     Z0 = Z_next[..., 0] @ A00[..., 0] + cvec[..., 0]  # d(theta, p, v)_end / d theta_start
     Pg = _mm(Z_next, Jri)
     c = 0.5 * dt + tau
