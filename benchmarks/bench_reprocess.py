@@ -172,7 +172,7 @@ def _batch_subprocess(files, outdir: Path, cache: Path, workers: int, force: boo
     return res
 
 
-def peak_memory(mcap: Path, work: Path, smoother: str) -> dict:
+def peak_memory(mcap: Path, work: Path, smoother: str, segment_minutes: float | None = None) -> dict:
     """``jaxslam reprocess`` of ``mcap`` (ESKF, ``smoother``, every output) in a fresh process;
     its peak resident memory and wall time. The peak is the child's ``VmHWM`` (its own address
     space since ``exec``), not ``ru_maxrss``: Linux folds the high-water mark of the forked copy
@@ -184,10 +184,11 @@ def peak_memory(mcap: Path, work: Path, smoother: str) -> dict:
     cfg = work / f"mem_{smoother}.yaml"
     cfg.write_text(f"filter:\n  type: eskf\nsmoother:\n  mode: {smoother}\n")
     out = work / f"mem_{mcap.stem}_{smoother}"
+    seg = [] if segment_minutes is None else ["--segment-minutes", f"{segment_minutes:g}"]
     code = (
         "import json,resource,sys\n"
         "from jaxslam.cli.main import main\n"
-        f"rc=main(['reprocess',{str(mcap)!r},'-o',{str(out)!r},'-c',{str(cfg)!r},'--share','-q'])\n"
+        f"rc=main(['reprocess',{str(mcap)!r},'-o',{str(out)!r},'-c',{str(cfg)!r},'--share','-q',*{seg!r}])\n"
         "hwm=[l for l in open('/proc/self/status') if l.startswith('VmHWM:')]\n"
         "kb=int(hwm[0].split()[1]) if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
         "print(json.dumps({'rc':rc,'maxrss_kb':kb}))\n"
@@ -202,25 +203,34 @@ def peak_memory(mcap: Path, work: Path, smoother: str) -> dict:
     return {"seconds": time.perf_counter() - t0, "peak_rss_mb": res["maxrss_kb"] / 1024.0}
 
 
-def memory_scaling(work: Path, hours: list[float], smoother: str) -> list[dict]:
+def memory_scaling(work: Path, hours: list[float], smoother: str, segment_minutes: float | None = None,
+                   smoke: bool = False) -> list[dict]:
     """Peak memory of ``jaxslam reprocess`` against mission length: what grows with the log
     (its samples, held as arrays of the used numbers, and the per-fix outputs) shows as the
     slope in MB per hour; the working set of the chunked filter and the fixed-lag smoother
-    is the intercept and must not grow."""
+    is the intercept. With ``segment_minutes`` every mission is also reprocessed segmented
+    (``--segment-minutes``, the bounded-memory path), in the same run: its slope must vanish."""
     rows = []
     for h in hours:
         mcap = work / f"mem_{h:g}h.mcap"
         simulate(mcap, h * 3600.0, 60.0 if h * 3600.0 > 600 else 10.0, seed=11)
-        r = peak_memory(mcap, work, smoother)
-        rows.append({"hours": h, "smoother": smoother, "mcap_mb": mcap.stat().st_size / 2**20, **r})
+        # (smoke: the segmented path on the longest mission only)
+        modes = [None] + ([segment_minutes] if segment_minutes and (not smoke or h == max(hours)) else [])
+        for seg in modes:
+            r = peak_memory(mcap, work, smoother, seg)
+            rows.append({"hours": h, "smoother": smoother, "mode": "whole" if seg is None else f"segments of {seg:g} min",
+                         "mcap_mb": mcap.stat().st_size / 2**20, **r})
         mcap.unlink()
-    if len(rows) >= 2:
-        import numpy as np
+    import numpy as np
 
-        x = np.array([r["hours"] for r in rows])
-        y = np.array([r["peak_rss_mb"] for r in rows])
+    for mode in {r["mode"] for r in rows}:
+        rs = [r for r in rows if r["mode"] == mode]
+        if len(rs) < 2:
+            continue
+        x = np.array([r["hours"] for r in rs])
+        y = np.array([r["peak_rss_mb"] for r in rs])
         slope, icpt = np.polyfit(x, y, 1)
-        for r in rows:
+        for r in rs:
             r["mb_per_hour_fit"] = float(slope)
             r["intercept_mb_fit"] = float(icpt)
     return rows
@@ -262,6 +272,8 @@ def main(argv=None) -> int:
     ap.add_argument("--memory-hours", type=float, nargs="+", metavar="H",
                     help="peak memory of reprocess (fixed-lag smoother) for missions of these lengths "
                          "(default: 0.25 0.5 1; smoke: 0.01 0.02)")
+    ap.add_argument("--memory-segment-minutes", type=float, default=None, metavar="M",
+                    help="the memory scaling also with --segment-minutes M (default 20; smoke 0.25)")
     ap.add_argument("--only-memory", action="store_true", help="only the memory scaling")
     ap.add_argument("--only-batch", action="store_true", help="only the batches")
     ap.add_argument("--batch-minutes", type=float, nargs="+", metavar="MIN",
@@ -279,15 +291,23 @@ def main(argv=None) -> int:
         if args.only_batch:
             return _batches(work, batch_n, batch_lengths)
         hours = args.memory_hours or ([0.01, 0.02] if args.smoke else [0.25, 0.5, 1.0])
-        mrows = memory_scaling(work, hours, "fixed_lag")
+        seg_min = args.memory_segment_minutes or (0.25 if args.smoke else 20.0)
+        mrows = memory_scaling(work, hours, "fixed_lag", seg_min, smoke=args.smoke)
         for r in mrows:
             emit({"bench": "memory", **r})
-        table(mrows, [("hours", "mission h"), ("mcap_mb", "MCAP MB"), ("peak_rss_mb", "peak RSS MB"),
+        table(mrows, [("hours", "mission h"), ("mode", "mode"), ("mcap_mb", "MCAP MB"), ("peak_rss_mb", "peak RSS MB"),
                       ("seconds", "wall s")], title="peak memory of `jaxslam reprocess` (ESKF, fixed-lag smoother, all outputs)")
-        if len(mrows) >= 2 and max(hours) >= 0.5:  # shorter: the slope is noise
-            m = mrows[0]
-            print(f"peak RSS ~ {m['intercept_mb_fit']:.0f} MB + {m['mb_per_hour_fit']:.0f} MB per hour of log "
-                  f"(fit; projected 10 h: {m['intercept_mb_fit'] + 10 * m['mb_per_hour_fit']:.0f} MB)")
+        if len(hours) >= 2 and max(hours) >= 0.5:  # shorter: the slope is noise
+            for mode in dict.fromkeys(r["mode"] for r in mrows):
+                m = next(r for r in mrows if r["mode"] == mode)
+                print(f"{mode}: peak RSS ~ {m['intercept_mb_fit']:.0f} MB + {m['mb_per_hour_fit']:.0f} MB per hour of log "
+                      f"(fit; projected 10 h: {m['intercept_mb_fit'] + 10 * m['mb_per_hour_fit']:.0f} MB)")
+            w = [r for r in mrows if r["mode"] == "whole"]
+            g = [r for r in mrows if r["mode"] != "whole"]
+            if g:
+                    print(f"longest mission ({w[-1]['hours']:g} h): peak RSS whole / segmented = "
+                      f"{w[-1]['peak_rss_mb'] / g[-1]['peak_rss_mb']:.2f}x, wall time segmented / whole = "
+                      f"{g[-1]['seconds'] / w[-1]['seconds']:.2f}x")
         if args.only_memory:
             return 0
         long = work / "long.mcap"

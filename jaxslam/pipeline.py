@@ -36,11 +36,14 @@ from jaxslam.solution import NavSolution, SensorDiagnostics
 __all__ = [
     "Prepared",
     "prepare",
+    "align_log",
+    "Aligned",
     "nav_params",
     "initial_filter_state",
     "make_core",
     "mounted_imu",
     "run_filter",
+    "filter_timeline",
     "uses_epoch_engine",
     "CHUNK_BLOCKS",
 ]
@@ -94,24 +97,27 @@ def mounted_imu(log: MissionLog, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     return log.imu.gyro_frd @ R.T, log.imu.accel_frd @ R.T
 
 
-def ahrs_yaw(log: MissionLog, cfg: Config, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ahrs_yaw(log: MissionLog, cfg: Config, rate_hz: float, first: int = 0,
+             required: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """AHRS yaw measurements from the IMU messages' orientation (``imu.orientation_yaw_*``):
     ``(stamp_ns (M,), y (M, 3) = [yaw, 0, 0] rad, cov (M, 3, 3) NaN)``, the yaw of the body x axis
     (the IMU orientation composed with ``imu.mounting_rpy_deg``) minus the configured offset, at
-    most ``orientation_yaw_rate_hz`` (every m-th sample with a valid orientation). Raises
-    InputError naming the topic when the messages carry no orientation."""
+    most ``orientation_yaw_rate_hz`` (every m-th sample with a valid orientation, starting with
+    the ``first``-th: a later segment of a mission continues the decimation). Raises InputError
+    naming the topic when the messages carry no orientation (``required``; else: none)."""
     from jaxslam.io.errors import InputError
 
     q = log.imu.q_ned_frd
     ok = np.zeros(log.imu.n, bool) if q is None else np.all(np.isfinite(np.asarray(q)), axis=1)
-    if not ok.any():
+    if not ok.any() and required:
         raise InputError(
             "imu.orientation_yaw_sigma_deg is set but no IMU message carries an orientation "
             "(orientation_covariance[0] = -1 in every message)", file=log.source, topic=log.imu.topic,
             field="orientation", kind="schema")
     idx = np.nonzero(ok)[0]
-    m = max(1, int(round(rate_hz / cfg.imu.orientation_yaw_rate_hz)))
-    idx = idx[::m]
+    idx = idx[int(first) :: ahrs_yaw_every(cfg, rate_hz)]
+    if idx.size == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
     R = np.asarray(_from_quat(jnp.asarray(np.asarray(q, np.float64)[idx])))
     rpy = np.deg2rad(np.asarray(cfg.imu.mounting_rpy_deg, dtype=float))
     if np.any(rpy):  # R_ned_body = R_ned_imu R_imu_body, R_imu_body = R_body_imu^T
@@ -123,8 +129,32 @@ def ahrs_yaw(log: MissionLog, cfg: Config, rate_hz: float) -> tuple[np.ndarray, 
     return np.asarray(log.imu.stamp_ns)[idx], y, np.full((idx.size, 3, 3), np.nan)
 
 
-def prepare(log: MissionLog, cfg: Config, block_size: Optional[int] = None) -> Prepared:
-    """Origin, alignment and timeline for ``log`` under ``cfg``."""
+def ahrs_yaw_every(cfg: Config, rate_hz: float) -> int:
+    """AHRS yaw decimation: every m-th sample with a valid orientation (:func:`ahrs_yaw`)."""
+    return max(1, int(round(rate_hz / cfg.imu.orientation_yaw_rate_hz)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Aligned:
+    """What :func:`prepare` derives from a log before the timeline: the filter's inputs in its
+    frames (IMU mounted to body FRD, fixes in NED at ``origin_lla``, AHRS yaw) and the alignment."""
+
+    origin_lla: np.ndarray
+    roles: tuple[str, ...]
+    topics: tuple[str, ...]
+    alignment: _alignment.Alignment
+    imu_rate_hz: float
+    output_every: int  # IMU samples per output block
+    yaw_stream: bool
+    stamp_ns: np.ndarray  # (N,) IMU
+    gyro: np.ndarray  # (N, 3) body FRD
+    accel: np.ndarray  # (N, 3)
+    streams: list  # per antenna (and AHRS yaw) (stamp_ns (M,), y (M, 3), cov (M, 3, 3))
+
+
+def align_log(log: MissionLog, cfg: Config, yaw_required: bool = True) -> Aligned:
+    """Origin, antenna roles, inputs in the filter's frames and the initial alignment of ``log``
+    (yaw_required: see :func:`ahrs_yaw`'s ``required``)."""
     if "primary" not in log.gnss or log.gnss["primary"].n == 0:
         raise _alignment.AlignmentError(f"{log.source}: no primary GNSS fixes")
     origin = (
@@ -163,21 +193,36 @@ def prepare(log: MissionLog, cfg: Config, block_size: Optional[int] = None) -> P
     rate = 1.0 / dt_imu
     every = max(1, int(round(rate / cfg.output.rate_hz)))
     yaw_stream = cfg.imu.orientation_yaw_sigma_deg is not None
-    streams = fixes + ([ahrs_yaw(log, cfg, rate)] if yaw_stream else [])
+    streams = fixes + ([ahrs_yaw(log, cfg, rate, required=yaw_required)] if yaw_stream else [])
+    topics = tuple(log.gnss[r.split("_", 1)[1]].topic for r in roles)
+    return Aligned(
+        origin_lla=origin, roles=roles, topics=topics, alignment=al, imu_rate_hz=rate, output_every=every,
+        yaw_stream=yaw_stream, stamp_ns=np.asarray(log.imu.stamp_ns), gyro=gyro, accel=accel, streams=streams,
+    )
+
+
+def prepare(log: MissionLog, cfg: Config, block_size: Optional[int] = None) -> Prepared:
+    """Origin, alignment and timeline for ``log`` under ``cfg``."""
+    a = align_log(log, cfg)
     tl = build_timeline(
-        log.imu.stamp_ns,
-        gyro,
-        accel,
-        streams,
-        start_index=al.start_index,
-        output_every=every,
+        a.stamp_ns,
+        a.gyro,
+        a.accel,
+        a.streams,
+        start_index=a.alignment.start_index,
+        output_every=a.output_every,
         block_size=block_size,
         block_multiple=_K_QUANTUM,
     )
-    topics = tuple(log.gnss[r.split("_", 1)[1]].topic for r in roles)
+    return prepared(a, tl)
+
+
+def prepared(a: Aligned, tl: Timeline, alignment: Optional[_alignment.Alignment] = None) -> Prepared:
+    """The :class:`Prepared` of ``a`` with timeline ``tl`` (alignment: default ``a``'s)."""
     return Prepared(
-        origin_lla=origin, roles=roles, topics=topics, alignment=al, timeline=tl, imu_rate_hz=rate,
-        yaw_stream=yaw_stream,
+        origin_lla=a.origin_lla, roles=a.roles, topics=a.topics,
+        alignment=a.alignment if alignment is None else alignment, timeline=tl, imu_rate_hz=a.imu_rate_hz,
+        yaw_stream=a.yaw_stream,
     )
 
 
@@ -400,8 +445,28 @@ def run_filter(
         jnp.asarray(cfg.imu.initial_gyro_bias),
         deferred=core.flush is not nav._identity,
     ))  # core.init: the same pending structure in every chunk (one compilation)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(
+            total=prep.timeline.shape[0], desc=f"{ftype} {log.source}", unit="epoch", leave=False, disable=None
+        )
+    x_blocks, P_blocks, streams, _ = filter_timeline(cfg, core, params, prep.timeline, fs0, chunk_blocks, bar)
+    if bar is not None:
+        bar.close()
+    return _solution(log, cfg, prep, params, fs0, x_blocks, P_blocks, streams, ftype, time.perf_counter() - t_start)
+
+
+def filter_timeline(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams, tl: Timeline, fs0,
+                    chunk_blocks: int = CHUNK_BLOCKS, bar=None):
+    """Run the filter from ``fs0`` (the state at ``tl.t0_ns``) over every block of ``tl``.
+
+    Returns ``(x_blocks, P_blocks, streams, fs)``: the block-end states and covariances (host
+    arrays, leading axis B), per stream the attempted updates (:func:`_attempted_updates`) and
+    the filter state after the last block (device arrays; a later timeline that starts at
+    that block's end continues from it: :mod:`jaxslam.streaming`). bar: a tqdm bar advanced per chunk."""
     fs = fs0
-    tl = prep.timeline
     n_blocks = tl.shape[0]
     # chunk length: a power of two up to chunk_blocks, so missions of any length reuse a
     # handful of compiled shapes (the last chunk is padded with no-op blocks)
@@ -411,13 +476,6 @@ def run_filter(
     # hour of 200 Hz IMU for the few slots in 40 that hold a fix)
     xs, Ps = [], []
     diags: list[list[dict]] = []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(
-            total=n_blocks, desc=f"{ftype} {log.source}", unit="epoch", leave=False, disable=None
-        )
     run_epochs = _epoch_runner(cfg, core, params, tl, C) if uses_epoch_engine(cfg, core) else None
 
     def collect(out, slot, s: int, m: int) -> None:  # host copies of one chunk's results
@@ -445,13 +503,11 @@ def run_filter(
         del out
     collect(*in_flight)
     del in_flight
-    if bar is not None:
-        bar.close()
     cat = lambda *xs: np.concatenate(xs)  # noqa: E731
     x_blocks = jax.tree_util.tree_map(cat, *xs)
     P_blocks = np.concatenate(Ps)
     streams = [{k: np.concatenate([c[j][k] for c in diags]) for k in diags[0][j]} for j in range(len(diags[0]))]
-    return _solution(log, cfg, prep, params, fs0, x_blocks, P_blocks, streams, ftype, time.perf_counter() - t_start)
+    return x_blocks, P_blocks, streams, fs
 
 
 def _attempted_updates(d, slot_stamp_ns: np.ndarray, m: int, slot: np.ndarray | None = None) -> dict:

@@ -187,6 +187,52 @@ def check_gaps(mlog, max_imu_gap_s: float = MAX_IMU_GAP_S) -> None:
             )
 
 
+class SegmentGaps:
+    """:func:`check_gaps` over a log read in segments: each segment's stamps are checked with
+    the last stamp of the previous one in front (a clock jump between segments raises too);
+    ``gaps`` add up, ``max_gap_s`` is the largest over the segments (medians per segment).
+    :meth:`apply` writes them into the whole log's counts."""
+
+    def __init__(self, max_imu_gap_s: float = MAX_IMU_GAP_S):
+        self.max_imu_gap_s = max_imu_gap_s
+        self.last: dict = {}
+        self.stats: dict = {}
+
+    def check(self, seg) -> None:
+        import numpy as np
+
+        from jaxslam.measurements import ImuSamples, MissionLog
+
+        def ext(topic, stamps):
+            prev = self.last.get(topic)
+            s = np.asarray(stamps, np.int64)
+            if s.size:
+                self.last[topic] = int(s[-1])
+            return s if prev is None else np.concatenate([[prev], s])
+
+        t_imu = ext(seg.imu.topic, seg.imu.stamp_ns)
+        z = np.zeros((t_imu.size, 3))
+        gnss = {r: _StampsOnly(fx.topic, ext(fx.topic, fx.stamp_ns)) for r, fx in seg.gnss.items()}
+        stand_in = MissionLog(source=seg.source, imu=ImuSamples(t_imu, z, z, topic=seg.imu.topic), gnss=gnss, counts={})
+        check_gaps(stand_in, self.max_imu_gap_s)
+        for topic, c in stand_in.counts.items():
+            o = self.stats.setdefault(topic, {"gaps": 0, "max_gap_s": 0.0})
+            o["gaps"] += int(c["gaps"])
+            o["max_gap_s"] = max(o["max_gap_s"], float(c["max_gap_s"]))
+
+    def apply(self, counts: dict) -> dict:
+        out = {t: dict(c) for t, c in counts.items()}
+        for topic, c in self.stats.items():
+            out.setdefault(topic, {}).update(c)
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class _StampsOnly:
+    topic: str
+    stamp_ns: object
+
+
 def read_log(mission: os.PathLike | str, cfg):
     """Read a mission with the configured topics: a ROS 1 bag (``#ROSBAG V2.0`` magic, via
     :mod:`jaxslam.io.rosbag1`) or a ROS 2 MCAP / rosbag2 folder (:mod:`jaxslam.io.mcap_reader`);
@@ -196,10 +242,16 @@ def read_log(mission: os.PathLike | str, cfg):
     return mlog
 
 
-def _read(mission, cfg):
+def _topics(cfg) -> dict:
+    """The reader's topics of ``cfg``: a single-antenna configuration does not read the secondary."""
     topics = dataclasses.asdict(cfg.topics)
-    if cfg.gnss.secondary is None:  # single-antenna configuration: do not read the secondary
+    if cfg.gnss.secondary is None:
         topics["gnss_secondary"] = None
+    return topics
+
+
+def _read(mission, cfg):
+    topics = _topics(cfg)
     from jaxslam.io.rosbag1 import is_ros1_bag
 
     if Path(mission).is_file() and is_ros1_bag(mission):
@@ -239,6 +291,7 @@ def reprocess_mission(
     mission_label: Optional[str] = None,
     t_start: Optional[float] = None,
     smooth: bool = True,
+    segment_s: Optional[float] = None,
 ) -> dict:
     """Read, filter, smooth (``smooth=True``: the mission factor graph of
     :mod:`jaxslam.smoother.mission`, initialised from the filter), close loops on the side-scan
@@ -247,7 +300,13 @@ def reprocess_mission(
     work of ``jaxslam reprocess``); returns the summary written. Exceptions propagate
     (InputError, AlignmentError, OSError, ...).
 
-    mission_label: the mission as recorded in summary.json (default: ``mission`` as given)."""
+    mission_label: the mission as recorded in summary.json (default: ``mission`` as given).
+    segment_s: read and process the log in segments of this many seconds of header stamps
+    (:func:`reprocess_mission_segmented`: bounded memory); None: the whole log at once."""
+    if segment_s is not None:
+        return reprocess_mission_segmented(
+            mission, out, cfg, segment_s=segment_s, config_path=config_path, report=report, share=share,
+            progress=progress, mission_label=mission_label, t_start=t_start, smooth=smooth)
     from jaxslam.batch.jit_memory import release_heap
     from jaxslam.io.outputs import write_outputs
     from jaxslam.pipeline import prepare, run_filter
@@ -324,6 +383,154 @@ def reprocess_mission(
     )
 
 
+def reprocess_mission_segmented(
+    mission: os.PathLike | str,
+    out: os.PathLike | str,
+    cfg,
+    *,
+    segment_s: float,
+    config_path: Optional[str] = None,
+    report: bool = True,
+    share: bool = False,
+    progress: bool = False,
+    mission_label: Optional[str] = None,
+    t_start: Optional[float] = None,
+    smooth: bool = True,
+) -> dict:
+    """:func:`reprocess_mission` in bounded memory, for missions of many hours: the MCAP read in
+    segments of ``segment_s`` seconds (:func:`jaxslam.io.mcap_reader.read_mission_segments`),
+    filtered part by part from the carried state (:mod:`jaxslam.streaming`), smoothed by the
+    fixed-lag smoother over the parts (:func:`jaxslam.smoother.mission.smooth_parts_fixed_lag`,
+    window and step of the ``smoother`` configuration, whatever its ``mode``), every part
+    written as it comes (:class:`jaxslam.io.streamed.SolutionStream`): the same files and
+    schemas as the whole-log path. The report, the HTML report and the GeoJSON track show a
+    thinned solution (one epoch per 2 s); the summary's statistics are over every epoch.
+    Side-scan pings are not processed on this path (logged, ``summary["sonar"]`` says so).
+    MCAP only (ROS 1 bags: the whole-log path)."""
+    from jaxslam import streaming
+    from jaxslam.io.atomic import atomic_directory
+    from jaxslam.io.mcap_reader import read_mission_segments
+    from jaxslam.io.mcap_writer import OdometryMcapWriter
+    from jaxslam.io.outputs import is_output_dir, summary_dict, write_summary_json
+    from jaxslam.io.streamed import SolutionStream
+    from jaxslam.smoother.mission import FixedLag, smooth_parts_fixed_lag
+    from jaxslam.smoother.solver import LevenbergMarquardt
+    from jaxslam.sonar.mission import mission_has_topic
+
+    from jaxslam.io.rosbag1 import is_ros1_bag
+
+    if Path(mission).is_file() and is_ros1_bag(mission):
+        from jaxslam.config import ConfigError
+
+        raise ConfigError(f"{mission}: segmented reprocessing reads MCAP logs only (a ROS 1 bag is read whole)")
+    lg = logging.getLogger("jaxslam.reprocess")
+    t_start = time.perf_counter() if t_start is None else t_start
+    topics = _topics(cfg)
+    label = os.fspath(mission) if mission_label is None else mission_label
+    sm = cfg.smoother
+    fixed_lag = FixedLag(sm.window_keyframes, sm.step_keyframes, LevenbergMarquardt(max_iterations=sm.max_iterations))
+    timings: dict = {}
+    with atomic_directory(out, may_replace=is_output_dir) as tmp, contextlib.ExitStack() as stack:
+        t0 = time.perf_counter()
+        gaps = SegmentGaps()
+
+        def checked(segs):
+            for seg in segs:
+                gaps.check(seg)
+                yield seg
+
+        # closed on an error too (the file, the progress bar)
+        segments = stack.enter_context(contextlib.closing(
+            checked(read_mission_segments(os.fspath(mission), topics, segment_s=segment_s))))
+        odo = None  # odometry.mcap: opened at the first part (the origin is known then)
+        state: dict = {}
+        filt_out = smooth_out = None
+        first_part = {}
+
+        def filter_parts():
+            nonlocal filt_out, odo
+            parts = stack.enter_context(contextlib.closing(
+                streaming.filter_parts(segments, cfg, cfg.filter.type, progress=progress, state=state)))
+            for prep, part in parts:
+                if filt_out is None:
+                    if share:
+                        odo = stack.enter_context(OdometryMcapWriter(tmp / "odometry.mcap", prep.origin_lla))
+                    filt_out = SolutionStream(tmp / "estimates.npz", tmp / "trajectory.csv", odometry=odo)
+                    stack.callback(filt_out.close)
+                    first_part.update(roles=prep.roles, topics=prep.topics)
+                filt_out.add(part)
+                yield prep, part
+
+        summary_sm: dict = {}
+        if smooth:
+            t1 = time.perf_counter()
+            for sp in smooth_parts_fixed_lag(cfg, filter_parts(), lambda: state["fs0"], fixed_lag, summary_sm):
+                if smooth_out is None:
+                    smooth_out = SolutionStream(tmp / "estimates_smoothed.npz", tmp / "trajectory_smoothed.csv")
+                    stack.callback(smooth_out.close)
+                smooth_out.add(sp)
+            summary_sm["seconds"] = time.perf_counter() - t1  # (reading and filtering interleaved)
+        else:
+            for _ in filter_parts():
+                pass
+        timings["read_filter_smooth"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        thin, whole = filt_out.finish()
+        thin = dataclasses.replace(thin, counts=gaps.apply(thin.counts))
+        smoothed_thin = None
+        if smooth_out is not None:
+            smoothed_thin, _ = smooth_out.finish(counts=thin.counts)
+        odo = None
+        stack.close()  # odometry.mcap complete
+        from jaxslam.io.config_file import save_config
+
+        save_config(cfg, tmp / "config.yaml")
+        if report:
+            from jaxslam.report import write_report
+
+            write_report(tmp / "report.png", thin, smoothed=smoothed_thin)
+        if share:
+            from jaxslam.io.geojson import write_track_geojson
+
+            write_track_geojson(tmp / "track.geojson", thin, label)
+        timings["write"] = time.perf_counter() - t0
+        summary = summary_dict(
+            thin, mission=label, seconds=time.perf_counter() - t_start, config_path=config_path, timings=timings,
+            imu_topic=cfg.topics.imu,
+            gnss_topics={r.split("_", 1)[1]: t for r, t in zip(first_part["roles"], first_part["topics"])},
+        )
+        summary.update(whole)
+        summary["segmented"] = {"segment_s": float(segment_s), "report_epoch_spacing_s": 2.0}
+        if smooth:
+            summary["smoother"] = {
+                "keyframes": summary_sm.get("n_keyframes"),
+                "initial_cost": summary_sm.get("initial_cost"),
+                "final_cost": summary_sm.get("cost"),
+                "iterations": summary_sm.get("iterations"),
+                "result": summary_sm.get("result"),
+                "seconds": summary_sm.get("seconds"),
+                "mode": "fixed_lag",
+                "windows": summary_sm.get("windows"),
+            }
+        if mission_has_topic(mission, cfg.sonar.topic):
+            lg.warning("%s: side-scan topic %s not processed: segmented reprocessing (bounded memory) "
+                       "does not run the side-scan stage", mission, cfg.sonar.topic)
+            summary["sonar"] = {"topic": cfg.sonar.topic, "loop_closures": 0,
+                                "loop_closure_status": "none: not run in segmented reprocessing"}
+        if share:
+            from jaxslam.report.html import write_html_report
+
+            t1 = time.perf_counter()
+            write_html_report(tmp / "report.html", thin, summary, title=Path(out).name)
+            summary["timings"]["report_html"] = time.perf_counter() - t1
+            summary["seconds"] = time.perf_counter() - t_start
+        from jaxslam.io.outputs import _json_safe
+
+        summary = _json_safe(summary)
+        write_summary_json(tmp / "summary.json", summary)
+    return summary
+
+
 # ----------------------------------------------------------------------------- tasks
 
 
@@ -341,6 +548,7 @@ class MissionTask:
     cache_dir: Optional[str] = None
     progress: bool = False
     smooth: bool = True
+    segment_s: Optional[float] = None  # bounded-memory segmented reprocessing (reprocess_mission)
 
 
 def _error_record(task: MissionTask, exc: BaseException, seconds: float) -> dict:
@@ -378,6 +586,7 @@ def process_task(task: MissionTask) -> dict:
                 mission_label=task.mission,
                 smooth=task.smooth,
                 t_start=t0,
+                segment_s=task.segment_s,
             )
     except Exception as exc:  # noqa: BLE001 - one bad mission must not stop the batch
         return _error_record(task, exc, time.perf_counter() - t0)
@@ -511,6 +720,7 @@ def run_batch(
     progress: bool = True,
     on_record: Optional[Callable[[dict], None]] = None,
     smooth: bool = True,
+    segment_s: Optional[float] = None,
 ) -> BatchResult:
     """Reprocess ``missions`` into ``outdir`` (module docstring); returns the records.
 
@@ -543,6 +753,7 @@ def run_batch(
             cache_dir=cache,
             progress=False,
             smooth=smooth,
+            segment_s=segment_s,
         )
         for n, m in zip(names, missions)
     ]

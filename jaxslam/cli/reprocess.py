@@ -75,6 +75,18 @@ def register(subparsers) -> None:
         ),
     )
     p.add_argument(
+        "--segment-minutes",
+        type=float,
+        default=None,
+        metavar="M",
+        help=(
+            "bounded memory for long missions: read, filter, smooth (fixed-lag, the smoother "
+            "section's window and step) and write the log M minutes of stamps at a time "
+            "(MCAP only); the same outputs, the reports drawn from one epoch per 2 s "
+            "(default: the whole log at once)"
+        ),
+    )
+    p.add_argument(
         "--share",
         action="store_true",
         help="single mission: also write odometry.mcap (Foxglove), track.geojson (QGIS) and "
@@ -123,6 +135,17 @@ def _load_cfg(args: argparse.Namespace):
     return cfg
 
 
+def _segment_s(args: argparse.Namespace):
+    m = args.segment_minutes
+    if m is None:
+        return None
+    if not (m > 0 and m < float("inf")):
+        from jaxslam.config import ConfigError
+
+        raise ConfigError(f"--segment-minutes must be a finite number > 0, got {m:g}")
+    return 60.0 * float(m)
+
+
 def _is_batch(args: argparse.Namespace) -> bool:
     return len(args.mission) > 1 or args.batch or args.ray is not None
 
@@ -157,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not (args.quiet or args.json),
             t_start=t_start,
             smooth=args.smooth,
+            segment_s=_segment_s(args),
         )
     parts = []
     for role, s in summary["sensors"].items():
@@ -237,6 +261,7 @@ def run_batch_command(args: argparse.Namespace) -> int:
         progress=not (args.quiet or args.json),
         on_record=on_record,
         smooth=args.smooth,
+        segment_s=_segment_s(args),
     )
     n, bad = len(res.records), res.n_failed
     log.info("%d missions: %d ok, %d failed (%.1f s); index %s", n, n - bad, bad, res.seconds,

@@ -64,7 +64,7 @@ import os
 import struct
 from io import BytesIO
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional
+from typing import Any, Callable, Iterator, Mapping, Optional
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -81,7 +81,10 @@ from jaxslam.io import ros_msgs
 from jaxslam.io.errors import InputError, format_stamp
 from jaxslam.measurements import GnssFixes, ImuSamples, MissionLog
 
-__all__ = ["DEFAULT_TOPICS", "REORDER_TOLERANCE_S", "read_mission", "resolve_mcap_path"]
+__all__ = [
+    "DEFAULT_TOPICS", "REORDER_TOLERANCE_S", "SEGMENT_GRACE_S", "add_counts", "read_mission",
+    "read_mission_segments", "resolve_mcap_path",
+]
 
 DEFAULT_TOPICS = ros_msgs.DEFAULT_TOPICS
 REORDER_TOLERANCE_S = 0.5
@@ -282,20 +285,24 @@ def _check_finite(path, sink: _Sink, stamps, values, used: np.ndarray) -> None:
                    kind="nonfinite")
 
 
-def _order_and_dedupe(path, sink: _Sink, stamps, values, tol_ns: int, counts: dict):
-    """Stable re-sort by stamp within ``tol_ns``, drop exact duplicates; returns the kept arrays."""
-    n = stamps.shape[0]
-    if n == 0:
-        counts["duplicates_dropped"] = counts["reordered"] = 0
-        return stamps, values
+def _check_stamps_positive(path, sink: _Sink, stamps) -> None:
     bad = np.flatnonzero(stamps <= 0)
     if bad.size:
         i = bad[0]
         raise _err("header stamp is zero or negative (unset?)", path, sink, field="header.stamp",
                    stamp=stamps[i], kind="time")
+
+
+def _late(path, sink: _Sink, stamps, tol_ns: int, latest_prior: Optional[int] = None) -> np.ndarray:
+    """(n,) bool: the message arrived after a later stamp of its topic (file order), raising for
+    a backward step beyond ``tol_ns``; ``latest_prior``: the latest stamp before ``stamps[0]``
+    (messages read earlier), None when there were none."""
+    n = stamps.shape[0]
     latest_before = np.empty(n, dtype=np.int64)
-    latest_before[0] = stamps[0]
+    latest_before[0] = stamps[0] if latest_prior is None else max(int(latest_prior), int(stamps[0]))
     np.maximum.accumulate(stamps[:-1], out=latest_before[1:])
+    if latest_prior is not None:
+        np.maximum(latest_before, latest_prior, out=latest_before)
     back = latest_before - stamps  # > 0: arrived after a later stamp
     too_far = np.flatnonzero(back > tol_ns)
     if too_far.size:
@@ -305,7 +312,20 @@ def _order_and_dedupe(path, sink: _Sink, stamps, values, tol_ns: int, counts: di
             f"{format_stamp(latest_before[i])} s; re-sort tolerance {tol_ns / 1e9:g} s)",
             path, sink, field="header.stamp", stamp=stamps[i], kind="time",
         )
-    late = back > 0
+    return back > 0
+
+
+def _order_and_dedupe(path, sink: _Sink, stamps, values, tol_ns: int, counts: dict, late=None):
+    """Stable re-sort by stamp within ``tol_ns``, drop exact duplicates; returns the kept arrays.
+    late: the rows' :func:`_late` flags when already known (checked against the messages read
+    before them), else computed here from these rows alone."""
+    n = stamps.shape[0]
+    if n == 0:
+        counts["duplicates_dropped"] = counts["reordered"] = 0
+        return stamps, values
+    _check_stamps_positive(path, sink, stamps)
+    if late is None:
+        late = _late(path, sink, stamps, tol_ns)
     if late.any():
         order = np.argsort(stamps, kind="stable")
         s, v = stamps[order], values[order]
@@ -334,9 +354,12 @@ def _order_and_dedupe(path, sink: _Sink, stamps, values, tol_ns: int, counts: di
     return s[keep], v[keep]
 
 
-def _finish_imu(path, sink: _ImuSink, tol_ns: int) -> tuple[ImuSamples, dict]:
+def _finish_imu(path, sink: _ImuSink, tol_ns: int, rows=None) -> tuple[ImuSamples, dict]:
+    """rows: ``(stamps, values, late)`` of a segment (:func:`read_mission_segments`; ``values``
+    a copy, changed in place); default the whole sink."""
     n = sink.n
-    st, v = sink.stamps[:n], sink.values[:n]
+    st, v, late = (sink.stamps[:n], sink.values[:n], None) if rows is None else rows
+    n = st.shape[0]
     counts = {"read": n}
     has_q = v[:, 10] != -1.0
     used = np.zeros(v.shape, dtype=bool)
@@ -347,7 +370,7 @@ def _finish_imu(path, sink: _ImuSink, tol_ns: int) -> tuple[ImuSamples, dict]:
     del used
     v[~has_q, 6:10] = np.nan  # unused entries must not tell duplicates apart (in place: the
     # sink's own storage, dropped after this; a copy would cost ~90 MB per hour of 200 Hz IMU)
-    st, v = _order_and_dedupe(path, sink, st, v, tol_ns, counts)
+    st, v = _order_and_dedupe(path, sink, st, v, tol_ns, counts, late)
     has_q = v[:, 10] != -1.0
     qn = np.linalg.norm(v[:, 6:10], axis=1)
     invalid = has_q & (qn == 0.0)
@@ -368,13 +391,17 @@ def _finish_imu(path, sink: _ImuSink, tol_ns: int) -> tuple[ImuSamples, dict]:
     return imu, counts
 
 
-def _finish_fix(path, sink: _FixSink, tol_ns: int) -> tuple[GnssFixes, dict]:
+def _finish_fix(path, sink: _FixSink, tol_ns: int, rows=None) -> tuple[GnssFixes, dict]:
+    """rows: ``(stamps, values, late)`` of a segment (late: flags of the fixes that are not
+    NO_FIX, in order); default the whole sink."""
     n = sink.n
-    st, v = sink.stamps[:n], sink.values[:n]
+    st, v, late = (sink.stamps[:n], sink.values[:n], None) if rows is None else rows
+    n = st.shape[0]
     counts = {"read": n}
     fix = v[:, 0] != ros_msgs.STATUS_NO_FIX
     counts["skipped_no_fix"] = int((~fix).sum())
     st, v = st[fix], v[fix]
+    late = None if late is None else late[fix]
     ctype = v[:, 13]
     used = np.zeros(v.shape, dtype=bool)
     used[:, 0:4] = True
@@ -399,7 +426,7 @@ def _finish_fix(path, sink: _FixSink, tol_ns: int) -> tuple[GnssFixes, dict]:
         i, j = bad[0]
         raise _err(f"negative variance {diag[i, j]!r}", path, sink,
                    field=sink.columns[4 + 4 * j], stamp=st[i])
-    st, v = _order_and_dedupe(path, sink, st, v, tol_ns, counts)
+    st, v = _order_and_dedupe(path, sink, st, v, tol_ns, counts, late)
     unknown = v[:, 13] == ros_msgs.COVARIANCE_TYPE_UNKNOWN
     cov_enu = v[:, 4:13].reshape(-1, 3, 3)
     cov_ned = np.asarray(geodesy.cov_enu_to_ned(cov_enu)) if len(st) else np.zeros((0, 3, 3))
@@ -552,13 +579,23 @@ class _LinearReader(StreamReader):
         return super()._read_record(opcode, length)
 
 
-def _linear_pass(path: Path, wanted: dict[str, str], sinks: dict[str, _Sink]):
-    """Read every record once; fill ``sinks``. Returns (channels, schemas, origin_lla)."""
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
+class _PassState:
+    """What the linear pass has seen so far besides the messages (filled as it goes)."""
+
+    def __init__(self) -> None:
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.origin_lla: Optional[np.ndarray] = None
+        self.last_good: Optional[int] = None
+
+
+def _linear_records(path: Path, wanted: dict[str, str], sinks: dict[str, _Sink], st: _PassState):
+    """Read every record once, filling ``sinks`` and ``st``; a generator that yields (None) after
+    each top-level record (a whole chunk), so that a caller can take finished rows out of the
+    sinks while the pass goes on (:func:`read_mission_segments`)."""
+    schemas, channels = st.schemas, st.channels
     handlers: dict[int, _Channel] = {}
     factory = DecoderFactory()
-    origin_lla = None
     last_good: Optional[int] = None
     current_topic: Optional[str] = None
     with open(path, "rb") as f:
@@ -590,7 +627,7 @@ def _linear_pass(path: Path, wanted: dict[str, str], sinks: dict[str, _Sink]):
                             )
                         stamp = sec * _NS + nsec
                         sink.push(stamp, row)
-                        last_good = stamp
+                        last_good = st.last_good = stamp
                         current_topic = None  # errors from here on are not this message's
                     elif isinstance(rec, Schema):
                         schemas[rec.id] = rec
@@ -618,7 +655,8 @@ def _linear_pass(path: Path, wanted: dict[str, str], sinks: dict[str, _Sink]):
                         current_topic = None
                     elif isinstance(rec, Metadata) and rec.name == MISSION_METADATA:
                         if "origin_lla" in rec.metadata:
-                            origin_lla = _parse_origin(path, rec.metadata["origin_lla"])
+                            st.origin_lla = _parse_origin(path, rec.metadata["origin_lla"])
+                yield None
         except InputError:
             raise
         except Exception as exc:  # noqa: BLE001 - every library failure becomes an InputError
@@ -627,7 +665,33 @@ def _linear_pass(path: Path, wanted: dict[str, str], sinks: dict[str, _Sink]):
                 reason += f"; last good header stamp {format_stamp(last_good)} s"
             raise InputError(reason, file=path, topic=current_topic, kind=kind) from exc
 
-    return channels, schemas, origin_lla
+
+def _linear_pass(path: Path, wanted: dict[str, str], sinks: dict[str, _Sink]):
+    """Read every record once; fill ``sinks``. Returns (channels, schemas, origin_lla)."""
+    st = _PassState()
+    for _ in _linear_records(path, wanted, sinks, st):
+        pass
+    return st.channels, st.schemas, st.origin_lla
+
+
+def _topics_and_tolerance(topics, require_secondary: bool, reorder_tolerance_s: float):
+    """The read options checked: (topic per role, role per wanted topic, tolerance ns, required topics)."""
+    t = dict(DEFAULT_TOPICS)
+    if topics:
+        unknown = set(topics) - set(DEFAULT_TOPICS)
+        if unknown:
+            raise ValueError(f"unknown topic roles {sorted(unknown)}; use {sorted(DEFAULT_TOPICS)}")
+        t.update(topics)
+    if not t.get("imu") or not t.get("gnss_primary"):
+        raise ValueError("the imu and gnss_primary topics are required")
+    if require_secondary and not t.get("gnss_secondary"):
+        raise ValueError("require_secondary=True needs a gnss_secondary topic")
+    wanted = {name: role for role, name in t.items() if name}
+    if len(wanted) != sum(1 for name in t.values() if name):
+        raise ValueError(f"topic names must be distinct, got {t}")
+    tol_ns = int(round(float(reorder_tolerance_s) * 1e9))
+    required = [t["imu"], t["gnss_primary"]] + ([t["gnss_secondary"]] if require_secondary else [])
+    return t, wanted, tol_ns, required
 
 
 def read_mission(
@@ -650,22 +714,7 @@ def read_mission(
     Returns a :class:`MissionLog` with ``gnss["primary"]`` (and ``gnss["secondary"]`` when present)
     and ``counts[topic]`` as described in the module docstring. Raises :class:`InputError`.
     """
-    t = dict(DEFAULT_TOPICS)
-    if topics:
-        unknown = set(topics) - set(DEFAULT_TOPICS)
-        if unknown:
-            raise ValueError(f"unknown topic roles {sorted(unknown)}; use {sorted(DEFAULT_TOPICS)}")
-        t.update(topics)
-    if not t.get("imu") or not t.get("gnss_primary"):
-        raise ValueError("the imu and gnss_primary topics are required")
-    if require_secondary and not t.get("gnss_secondary"):
-        raise ValueError("require_secondary=True needs a gnss_secondary topic")
-    wanted = {name: role for role, name in t.items() if name}
-    if len(wanted) != sum(1 for name in t.values() if name):
-        raise ValueError(f"topic names must be distinct, got {t}")
-    tol_ns = int(round(float(reorder_tolerance_s) * 1e9))
-
-    required = [t["imu"], t["gnss_primary"]] + ([t["gnss_secondary"]] if require_secondary else [])
+    t, wanted, tol_ns, required = _topics_and_tolerance(topics, require_secondary, reorder_tolerance_s)
     path = resolve_mcap_path(path)
     sizes = _presized_from_summary(path, wanted, required)
     sinks: dict[str, _Sink] = {
@@ -697,6 +746,210 @@ def read_mission(
             continue
         gnss[role] = fixes
     return MissionLog(source=str(path), imu=imu, gnss=gnss, counts=counts, origin_lla=origin_lla)
+
+
+#: how far past a segment's end (header-stamp seconds, the latest stamp read on any topic) the
+#: segmented reader reads before it hands the segment over; a message of a segment arriving
+#: later than that is an error (:func:`read_mission_segments`)
+SEGMENT_GRACE_S = 30.0
+
+
+class _SegmentRows:
+    """Per topic: the rows of a sink already checked for order (their ``late`` flags) and the
+    latest stamp of every message taken out of the sink before (for the order check)."""
+
+    def __init__(self) -> None:
+        self.checked = 0
+        self.late = np.zeros(0, dtype=bool)
+        self.latest: Optional[int] = None
+
+
+def _used_rows(sink: _Sink, values: np.ndarray) -> np.ndarray:
+    """Rows that take part in the order and duplicate checks (GNSS: not NO_FIX)."""
+    if isinstance(sink, _FixSink):
+        return values[:, 0] != ros_msgs.STATUS_NO_FIX
+    return np.ones(values.shape[0], dtype=bool)
+
+
+def _take_segment(path, sink: _Sink, rows: _SegmentRows, end: Optional[int], start: Optional[int], tol_ns: int,
+                  grace_s: float = SEGMENT_GRACE_S):
+    """Take the rows stamped before ``end`` (all when None) out of ``sink``: returns
+    ``(stamps, values, late)`` copies. The rows read since the last call are first checked
+    for order against every message of the topic read before them (:func:`_late`: the whole-
+    file reader's rule); a row stamped before ``start`` (a segment already handed over) raises."""
+    n = sink.n
+    st_all, v_all = sink.stamps[:n], sink.values[:n]
+    new = slice(rows.checked, n)
+    late_new = np.zeros(n - rows.checked, dtype=bool)
+    used = _used_rows(sink, v_all[new])
+    if used.any():
+        s_used = st_all[new][used]
+        _check_stamps_positive(path, sink, s_used)
+        late_new[used] = _late(path, sink, s_used, tol_ns, rows.latest)
+        m = int(s_used.max())
+        rows.latest = m if rows.latest is None else max(rows.latest, m)
+    late = np.concatenate([rows.late, late_new])
+    take = np.ones(n, dtype=bool) if end is None else st_all < end
+    if start is not None:
+        early = np.flatnonzero(take & (st_all < start) & _used_rows(sink, v_all))
+        if early.size:
+            i = early[0]
+            raise _err(
+                f"message arrived after its segment (ending {format_stamp(start)} s) was handed over: "
+                f"the segmented reader reads {grace_s:g} s of stamps past a segment's end; "
+                "read the file whole (read_mission) or give a larger grace_s",
+                path, sink, field="header.stamp", stamp=st_all[i], kind="time",
+            )
+    out = (st_all[take].copy(), v_all[take].copy(), late[take])
+    keep = ~take
+    k = int(keep.sum())
+    if k:
+        sink.stamps[:k] = st_all[keep]
+        sink.values[:k] = v_all[keep]
+    sink.n = k
+    rows.checked, rows.late = k, late[keep]
+    return out
+
+
+def add_counts(a: Mapping[str, Mapping[str, int]], b: Mapping[str, Mapping[str, int]]) -> dict:
+    """Per-topic counts of two segments added (every count is additive)."""
+    out = {topic: dict(c) for topic, c in a.items()}
+    for topic, c in b.items():
+        o = out.setdefault(topic, {})
+        for k, v in c.items():
+            o[k] = o.get(k, 0) + int(v)
+    return out
+
+
+def _holds_messages(log: MissionLog) -> bool:
+    """A segment that read any message (skipped ones too: their counts must reach the caller)."""
+    return any(c.get("read", 0) for c in log.counts.values())
+
+
+def _late_origin(path) -> InputError:
+    return InputError(
+        f"the metadata record {MISSION_METADATA} with origin_lla comes after the first segment was "
+        "handed over (the first fix was taken as the origin): read the file whole (read_mission)",
+        file=path, field=f"metadata {MISSION_METADATA}.origin_lla", kind="value")
+
+
+def read_mission_segments(
+    path: os.PathLike | str,
+    topics: Optional[Mapping[str, Optional[str]]] = None,
+    *,
+    segment_s: float,
+    require_secondary: bool = False,
+    reorder_tolerance_s: float = REORDER_TOLERANCE_S,
+    grace_s: float = SEGMENT_GRACE_S,
+) -> Iterator[MissionLog]:
+    """:func:`read_mission` one time segment at a time, in one linear pass: memory bounded by a
+    segment (plus ``grace_s`` of log), not by the mission.
+
+    Yields a :class:`MissionLog` per segment of header stamps ``[t0 + k segment_s,
+    t0 + (k + 1) segment_s)`` that holds messages (``t0``: the first IMU stamp in file order;
+    the first segment also takes anything stamped before it, the last anything after), in
+    time order. A segment is handed over once a stamp ``grace_s`` past its end has been read
+    on any topic. Each segment's arrays and counts are what :func:`read_mission` gives for
+    those stamps: concatenated, the segments' samples and fixes equal the whole-file read
+    (tested), and their counts add up to its counts (:func:`add_counts`; the order check of
+    every message runs against all messages of its topic before it, as in the whole-file
+    read). Differences: a message arriving after its segment was handed over raises
+    (InputError, kind ``time``); a segment may lack the IMU (an IMU gap longer than a
+    segment) or a GNSS role; the checks for a file without IMU messages or without usable
+    primary fixes, and for missing required channels in a file without an intact summary,
+    run at the end of the pass (after the segments before). ``origin_lla`` is that of the
+    file's metadata record when it precedes the first segment's end (the writer puts it first).
+    """
+    if not float(segment_s) > 0.0:
+        raise ValueError(f"segment_s must be > 0, got {segment_s}")
+    t, wanted, tol_ns, required = _topics_and_tolerance(topics, require_secondary, reorder_tolerance_s)
+    grace_ns = max(int(round(float(grace_s) * 1e9)), tol_ns)
+    seg_ns = int(round(float(segment_s) * 1e9))
+    path = resolve_mcap_path(path)
+    _presized_from_summary(path, wanted, required)  # fast schema / topic checks (sizes unused)
+    sinks: dict[str, _Sink] = {
+        name: (_ImuSink if role == "imu" else _FixSink)(name) for name, role in wanted.items()
+    }
+    rows = {name: _SegmentRows() for name in sinks}
+    imu_topic = t["imu"]
+    totals: dict[str, dict[str, int]] = {}
+    st = _PassState()
+
+    def segment(start: Optional[int], end: Optional[int]) -> MissionLog:
+        nonlocal totals
+        present = {ch.topic for ch in st.channels.values()}
+        counts: dict[str, dict[str, int]] = {}
+        imu, counts[imu_topic] = _finish_imu(
+            path, sinks[imu_topic], tol_ns, _take_segment(path, sinks[imu_topic], rows[imu_topic], end, start, tol_ns, grace_s))
+        gnss: dict[str, GnssFixes] = {}
+        for role_key, role in (("gnss_primary", "primary"), ("gnss_secondary", "secondary")):
+            name = t.get(role_key)
+            if not name or name not in present:
+                continue
+            fixes, counts[name] = _finish_fix(
+                path, sinks[name], tol_ns, _take_segment(path, sinks[name], rows[name], end, start, tol_ns, grace_s))
+            if fixes.n:
+                gnss[role] = fixes
+        totals = add_counts(totals, counts)
+        return MissionLog(source=str(path), imu=imu, gnss=gnss, counts=counts, origin_lla=st.origin_lla)
+
+    t0: Optional[int] = None
+    start: Optional[int] = None  # the current segment: [start, end) (start None: from -inf)
+    end: Optional[int] = None
+    latest: Optional[int] = None  # latest stamp read on any topic
+    seen = {name: 0 for name in sinks}
+
+    def cut():
+        """Hand over the segment [start, end) (if it holds messages) and move to the next one
+        that does (a clock jump or a gap longer than a segment skips the empty ones)."""
+        nonlocal start, end, handed, origin_first
+        log = segment(start, end)
+        start = end
+        nxt = [int(s.stamps[: s.n].min()) for s in sinks.values() if s.n]
+        first = min(nxt) if nxt else end
+        end = end + seg_ns * max(1, (first - end) // seg_ns + 1)
+        if _holds_messages(log):
+            if not handed:
+                origin_first = st.origin_lla
+            handed = True
+            yield log
+
+    handed, origin_first = False, None
+    for _ in _linear_records(path, wanted, sinks, st):
+        for name, sink in sinks.items():
+            if sink.n > seen[name]:
+                new = sink.stamps[seen[name] : sink.n][_used_rows(sink, sink.values[seen[name] : sink.n])]
+                if new.size:  # (NO_FIX fixes, never order-checked, do not move the hand-over)
+                    m = int(new.max())
+                    latest = m if latest is None else max(latest, m)
+                if t0 is None and name == imu_topic:
+                    t0 = int(sink.stamps[0])
+                    end = t0 + seg_ns
+        while end is not None and latest is not None and latest >= end + grace_ns:
+            if handed and st.origin_lla is not None and origin_first is None:
+                raise _late_origin(path)
+            yield from cut()
+        seen = {name: sink.n for name, sink in sinks.items()}
+    _require_topics(path, required, st.channels, st.schemas)
+    if handed and st.origin_lla is not None and origin_first is None:
+        raise _late_origin(path)
+    while end is not None and any(s.n and int(s.stamps[: s.n].max()) >= end for s in sinks.values()):
+        yield from cut()  # the end of the file: the whole segments left
+    log = segment(start, None)
+    if _holds_messages(log):
+        yield log
+    if totals.get(imu_topic, {}).get("used", 0) == 0:
+        raise InputError("topic has no messages", file=path, topic=imu_topic, kind="empty")
+    for role_key, role in (("gnss_primary", "primary"), ("gnss_secondary", "secondary")):
+        name = t.get(role_key)
+        if not name or (role == "secondary" and not require_secondary):
+            continue
+        c = totals.get(name, {"read": 0, "skipped_no_fix": 0, "used": 0})
+        if c.get("used", 0) == 0:
+            raise InputError(
+                f"topic has no usable fixes ({c.get('read', 0)} read, {c.get('skipped_no_fix', 0)} NO_FIX)",
+                file=path, topic=name, kind="empty",
+            )
 
 
 def _parse_origin(path: Path, text: str) -> np.ndarray:

@@ -33,6 +33,7 @@ __all__ = [
     "MISSION_METADATA",
     "write_mission_mcap",
     "write_odometry_mcap",
+    "OdometryMcapWriter",
     "pose_covariance_ros",
 ]
 
@@ -302,6 +303,86 @@ def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     )
 
 
+class OdometryMcapWriter:
+    """:func:`write_odometry_mcap` in batches: ``add(...)`` appends epochs (in time order) to the
+    file, written atomically when the ``with`` block ends without an error (a failed run leaves
+    no file); the messages equal those of one :func:`write_odometry_mcap` call with all epochs."""
+
+    def __init__(self, path: os.PathLike | str, origin_lla: np.ndarray, *, odom_topic: str = "/jaxslam/odometry",
+                 fix_topic: str = "/jaxslam/fix", frame_id: str = "map", child_frame_id: str = "base_link",
+                 fix_frame_id: str = "base_link", chunk_size: int = 1024 * 1024):
+        if odom_topic == fix_topic:
+            raise ValueError("odom_topic and fix_topic must differ")
+        self.path = Path(path)
+        self.origin_lla = np.asarray(origin_lla, dtype=np.float64).reshape(3)
+        self.topics = (odom_topic, fix_topic)
+        self.frames = (frame_id, child_frame_id, fix_frame_id)
+        self._cm = _atomic_mcap(self.path, chunk_size)
+        self._checked = False
+
+    def __enter__(self) -> "OdometryMcapWriter":
+        w = self._w = self._cm.__enter__()
+        self._s_odom = w.register_msgdef(ros_msgs.ODOMETRY, ros_msgs.MSGDEFS[ros_msgs.ODOMETRY])
+        self._s_fix = w.register_msgdef(ros_msgs.NAVSATFIX, ros_msgs.MSGDEFS[ros_msgs.NAVSATFIX])
+        w.add_metadata(
+            MISSION_METADATA,
+            {
+                "origin_lla": json.dumps([float(x) for x in self.origin_lla]),
+                "writer": "jaxslam.io.mcap_writer.write_odometry_mcap",
+                "frame_id": self.frames[0],
+            },
+        )
+        self._ch_odom = _raw_channel(w, self.topics[0], self._s_odom)
+        self._ch_fix = _raw_channel(w, self.topics[1], self._s_fix)
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        return bool(self._cm.__exit__(*exc))
+
+    def add(self, stamps_ns, p_ned, v_ned, q_ned_frd, P15, lla=None) -> None:
+        """Append epochs: stamps (N,) int64, p_ned / v_ned (N, 3), q_ned_frd (N, 4), P15
+        (N, 15, 15), lla (N, 3) (from p_ned when None)."""
+        frame_id, child_frame_id, fix_frame_id = self.frames
+        stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
+        n = stamps_ns.shape[0]
+        p_ned = np.asarray(p_ned, dtype=np.float64).reshape(n, 3)
+        v_ned = np.asarray(v_ned, dtype=np.float64).reshape(n, 3)
+        q_ned_frd = np.asarray(q_ned_frd, dtype=np.float64).reshape(n, 4)
+        P15 = np.asarray(P15, dtype=np.float64).reshape(n, 15, 15)
+        if lla is None:
+            lla = np.asarray(jax.vmap(geodesy.ned_to_lla, in_axes=(0, None))(p_ned, self.origin_lla))
+        lla = np.asarray(lla, dtype=np.float64).reshape(n, 3)
+        R = _quat_to_matrix(q_ned_frd)
+        p_enu = np.asarray(geodesy.ned_to_enu(p_ned))
+        q_enu_flu = ros_msgs.q_ned_frd_to_q_enu_flu(q_ned_frd)
+        v_flu = ros_msgs.frd_to_flu(np.einsum("nji,nj->ni", R, v_ned))
+        C_pose, C_twist = pose_covariance_ros(P15, R)
+        C_fix = np.asarray(geodesy.cov_ned_to_enu(P15[:, 0:3, 0:3]))
+        q_xyzw = np.asarray(q_enu_flu)[:, [1, 2, 3, 0]]
+        odo_rows = cdr.encode_rows(cdr.header_fields(stamps_ns, frame_id) + [
+            ("string", child_frame_id), ("f8", p_enu), ("f8", q_xyzw), ("f8", C_pose.reshape(n, 36)),
+            ("f8", v_flu), ("f8", np.zeros((n, 3))), ("f8", C_twist.reshape(n, 36)),
+        ], n)
+        if n and not self._checked:  # the vectorised encoding against mcap-ros2's, once per file
+            ref = {
+                "header": {"stamp": _stamp(int(stamps_ns[0])), "frame_id": frame_id},
+                "child_frame_id": child_frame_id,
+                "pose": {"pose": {"position": _xyz(p_enu[0]), "orientation": _quat_msg(q_enu_flu[0])},
+                         "covariance": [float(x) for x in C_pose[0].reshape(36)]},
+                "twist": {"twist": {"linear": _xyz(v_flu[0]), "angular": _xyz((0.0, 0.0, 0.0))},
+                          "covariance": [float(x) for x in C_twist[0].reshape(36)]},
+            }
+            cdr.checked_rows(odo_rows, _reference(self._s_odom, ref), ros_msgs.ODOMETRY)
+            self._checked = True
+        fix_rows = _navsatfix_rows(self._s_fix, stamps_ns, fix_frame_id, lla, C_fix,
+                                   np.full(n, ros_msgs.COVARIANCE_TYPE_KNOWN))
+        mw = self._w._writer
+        for i in range(n):
+            stamp = int(stamps_ns[i])
+            mw.add_message(channel_id=self._ch_odom, log_time=stamp, publish_time=stamp, sequence=0, data=odo_rows[i].tobytes())
+            mw.add_message(channel_id=self._ch_fix, log_time=stamp, publish_time=stamp, sequence=0, data=fix_rows[i].tobytes())
+
+
 def write_odometry_mcap(
     path: os.PathLike | str,
     stamps_ns: np.ndarray,
@@ -335,58 +416,7 @@ def write_odometry_mcap(
     covariances from :func:`pose_covariance_ros`. NavSatFix: ``lla`` with the position block of
     ``P15`` in ENU, type ``KNOWN``, ``status = STATUS_FIX``.
     """
-    path = Path(path)
-    stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
-    n = stamps_ns.shape[0]
-    p_ned = np.asarray(p_ned, dtype=np.float64).reshape(n, 3)
-    v_ned = np.asarray(v_ned, dtype=np.float64).reshape(n, 3)
-    q_ned_frd = np.asarray(q_ned_frd, dtype=np.float64).reshape(n, 4)
-    P15 = np.asarray(P15, dtype=np.float64).reshape(n, 15, 15)
-    origin_lla = np.asarray(origin_lla, dtype=np.float64).reshape(3)
-    if lla is None:
-        lla = np.asarray(jax.vmap(geodesy.ned_to_lla, in_axes=(0, None))(p_ned, origin_lla))
-    lla = np.asarray(lla, dtype=np.float64).reshape(n, 3)
-    if odom_topic == fix_topic:
-        raise ValueError("odom_topic and fix_topic must differ")
-
-    R = _quat_to_matrix(q_ned_frd)
-    p_enu = np.asarray(geodesy.ned_to_enu(p_ned))
-    q_enu_flu = ros_msgs.q_ned_frd_to_q_enu_flu(q_ned_frd)
-    v_flu = ros_msgs.frd_to_flu(np.einsum("nji,nj->ni", R, v_ned))
-    C_pose, C_twist = pose_covariance_ros(P15, R)
-    C_fix = np.asarray(geodesy.cov_ned_to_enu(P15[:, 0:3, 0:3]))
-
-    with _atomic_mcap(path, chunk_size) as w:
-        s_odom = w.register_msgdef(ros_msgs.ODOMETRY, ros_msgs.MSGDEFS[ros_msgs.ODOMETRY])
-        s_fix = w.register_msgdef(ros_msgs.NAVSATFIX, ros_msgs.MSGDEFS[ros_msgs.NAVSATFIX])
-        w.add_metadata(
-            MISSION_METADATA,
-            {
-                "origin_lla": json.dumps([float(x) for x in origin_lla]),
-                "writer": "jaxslam.io.mcap_writer.write_odometry_mcap",
-                "frame_id": frame_id,
-            },
-        )
-        q_xyzw = np.asarray(q_enu_flu)[:, [1, 2, 3, 0]]
-        odo_rows = cdr.encode_rows(cdr.header_fields(stamps_ns, frame_id) + [
-            ("string", child_frame_id), ("f8", p_enu), ("f8", q_xyzw), ("f8", C_pose.reshape(n, 36)),
-            ("f8", v_flu), ("f8", np.zeros((n, 3))), ("f8", C_twist.reshape(n, 36)),
-        ], n)
-        if n:
-            ref = {
-                "header": {"stamp": _stamp(int(stamps_ns[0])), "frame_id": frame_id},
-                "child_frame_id": child_frame_id,
-                "pose": {"pose": {"position": _xyz(p_enu[0]), "orientation": _quat_msg(q_enu_flu[0])},
-                         "covariance": [float(x) for x in C_pose[0].reshape(36)]},
-                "twist": {"twist": {"linear": _xyz(v_flu[0]), "angular": _xyz((0.0, 0.0, 0.0))},
-                          "covariance": [float(x) for x in C_twist[0].reshape(36)]},
-            }
-            cdr.checked_rows(odo_rows, _reference(s_odom, ref), ros_msgs.ODOMETRY)
-        fix_rows = _navsatfix_rows(s_fix, stamps_ns, fix_frame_id, lla, C_fix, np.full(n, ros_msgs.COVARIANCE_TYPE_KNOWN))
-        ch_odom, ch_fix = _raw_channel(w, odom_topic, s_odom), _raw_channel(w, fix_topic, s_fix)
-        mw = w._writer
-        for i in range(n):
-            stamp = int(stamps_ns[i])
-            mw.add_message(channel_id=ch_odom, log_time=stamp, publish_time=stamp, sequence=0, data=odo_rows[i].tobytes())
-            mw.add_message(channel_id=ch_fix, log_time=stamp, publish_time=stamp, sequence=0, data=fix_rows[i].tobytes())
-    return path
+    with OdometryMcapWriter(path, origin_lla, odom_topic=odom_topic, fix_topic=fix_topic, frame_id=frame_id,
+                            child_frame_id=child_frame_id, fix_frame_id=fix_frame_id, chunk_size=chunk_size) as w:
+        w.add(stamps_ns, p_ned, v_ned, q_ned_frd, P15, lla)
+    return Path(path)

@@ -78,6 +78,7 @@ __all__ = [
     "MissionProblem",
     "smooth_mission",
     "smooth_mission_fixed_lag",
+    "smooth_parts_fixed_lag",
     "smooth_log_configured",
     "mission_problem",
     "chain_marginals",
@@ -272,30 +273,95 @@ def fill_keyframe_gaps(stamps: np.ndarray, key_ev: np.ndarray, t0_ns: int, max_g
     return np.unique(np.concatenate(out))
 
 
+@dataclasses.dataclass(frozen=True)
+class Events:
+    """The timeline's real events in time order (the padding slots left out): stamps (E,) ns,
+    dt (E,) s, gyro / acc (E, 3) the covering IMU sample, GNSS ``has`` (E, A) and antenna
+    positions ``y`` (E, A, 3) NED; ``t0_ns``: the stamp of the state before the first event."""
+
+    stamp_ns: np.ndarray
+    dt: np.ndarray
+    gyro: np.ndarray
+    acc: np.ndarray
+    has: np.ndarray
+    y: np.ndarray
+    t0_ns: int
+    # the event at t0_ns when it is one (a buffer that starts at a keyframe, `after`): its GNSS
+    # fixes belong to the first keyframe; has0 (A,), y0 (A, 3), gyro0 (3,)
+    has0: Optional[np.ndarray] = None
+    y0: Optional[np.ndarray] = None
+    gyro0: Optional[np.ndarray] = None
+
+    @classmethod
+    def of(cls, prep: Prepared) -> "Events":
+        tl = prep.timeline
+        flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
+        st, dt, gyro, acc = flat(tl.slot_stamp_ns), flat(tl.dt), flat(tl.gyro), flat(tl.accel)
+        has, y = flat(tl.has), flat(tl.y)
+        real = st >= 0
+        A = len(prep.roles)  # GNSS only (not AHRS yaw)
+        return cls(st[real], dt[real], gyro[real], acc[real], has[real][:, :A], y[real][:, :A], int(tl.t0_ns))
+
+    def after(self, i: int) -> "Events":
+        """The events after event ``i`` (the state at event i starts them)."""
+        return Events(self.stamp_ns[i + 1 :], self.dt[i + 1 :], self.gyro[i + 1 :], self.acc[i + 1 :],
+                      self.has[i + 1 :], self.y[i + 1 :], int(self.stamp_ns[i]),
+                      self.has[i].copy(), self.y[i].copy(), self.gyro[i].copy())
+
+    def upto(self, i: int) -> "Events":
+        """Events ``0..i``."""
+        return dataclasses.replace(
+            self, stamp_ns=self.stamp_ns[: i + 1], dt=self.dt[: i + 1], gyro=self.gyro[: i + 1],
+            acc=self.acc[: i + 1], has=self.has[: i + 1], y=self.y[: i + 1])
+
+    def append(self, other: "Events") -> "Events":
+        cat = np.concatenate
+        return dataclasses.replace(
+            self, stamp_ns=cat([self.stamp_ns, other.stamp_ns]), dt=cat([self.dt, other.dt]),
+            gyro=cat([self.gyro, other.gyro]), acc=cat([self.acc, other.acc]), has=cat([self.has, other.has]),
+            y=cat([self.y, other.y]))
+
+
+def filter_prior(fs0: FilterState) -> dict:
+    """The first keyframe's prior: the filter's initial state and covariance."""
+    Rf0 = np.asarray(fs0.x.R)
+    J = _to_gtsam_tangent(Rf0)
+    P0 = J @ np.asarray(fs0.P) @ J.T
+    return {
+        "T": np.asarray(se3.from_rt(jnp.asarray(Rf0), jnp.asarray(fs0.x.p))),
+        "v": np.asarray(fs0.x.v),
+        "b": np.concatenate([np.asarray(fs0.x.ba), np.asarray(fs0.x.bg)]),
+        "d0": np.zeros(15),
+        "sqrt_info": np.asarray(noise.Gaussian.covariance(jnp.asarray(P0)).sqrt_info),
+    }
+
+
 def mission_problem(cfg: Config, prep: Prepared, filt: NavSolution, fs0: FilterState) -> MissionProblem:
     """Keyframes, interval sample ranges, factor inputs and initial values of a mission."""
-    tl = prep.timeline
-    flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
-    st, dt, gyro, acc = flat(tl.slot_stamp_ns), flat(tl.dt), flat(tl.gyro), flat(tl.accel)
-    has, y = flat(tl.has), flat(tl.y)
-    real = st >= 0
-    st, dt, gyro, acc, has, y = st[real], dt[real], gyro[real], acc[real], has[real], y[real]
-    has, y = has[:, : len(prep.roles)], y[:, : len(prep.roles)]  # GNSS only (not AHRS yaw)
-    key_ev = fill_keyframe_gaps(st, np.nonzero(has.any(axis=1))[0], int(tl.t0_ns), cfg.smoother.max_keyframe_gap_s)
-    key_stamp = np.concatenate([[tl.t0_ns], st[key_ev]]).astype(np.int64)
+    ev = Events.of(prep)
+    key_ev = fill_keyframe_gaps(ev.stamp_ns, np.nonzero(ev.has.any(axis=1))[0], ev.t0_ns, cfg.smoother.max_keyframe_gap_s)
+    return events_problem(cfg, np.asarray(prep.origin_lla), ev, key_ev, filt, filter_prior(fs0))
+
+
+def events_problem(cfg: Config, origin_lla: np.ndarray, ev: Events, key_ev: np.ndarray, filt: NavSolution,
+                   prior: dict) -> MissionProblem:
+    """The :class:`MissionProblem` of the events ``ev`` with keyframes at ``ev.t0_ns`` and at the
+    events ``key_ev``, initial values from ``filt`` and ``prior`` on the first keyframe."""
+    st, dt, gyro, acc, has, y = ev.stamp_ns, ev.dt, ev.gyro, ev.acc, ev.has, ev.y
+    key_stamp = np.concatenate([[ev.t0_ns], st[key_ev]]).astype(np.int64)
     # events of interval k: (key_ev[k-1], key_ev[k]]  (interval 0 starts at the initial state)
     bounds = np.concatenate([[-1], key_ev])
     lengths = np.diff(bounds)
     N = int(np.ceil(lengths.max() / 16) * 16)  # shared padded length (a multiple of 16)
 
     imu = cfg.imu
-    g = float(geodesy.normal_gravity(prep.origin_lla[0], prep.origin_lla[2]))
+    g = float(geodesy.normal_gravity(origin_lla[0], origin_lla[2]))
     pparams = PreintegrationParams.make_shared_d(
         g,
         accelerometer_covariance=np.eye(3) * imu.accelerometer_noise_density**2,
         gyroscope_covariance=np.eye(3) * imu.gyroscope_noise_density**2,
         integration_covariance=np.eye(3) * 1e-10,
-        omega_coriolis=np.asarray(geodesy.earth_rate_ned(prep.origin_lla[0])) if cfg.filter.earth_rotation else None,
+        omega_coriolis=np.asarray(geodesy.earth_rate_ned(origin_lla[0])) if cfg.filter.earth_rotation else None,
     )
     R0, p0, v0, ba0, bg0 = _interp_states(filt, key_stamp)
     bias0 = np.concatenate([ba0, bg0], axis=1)
@@ -307,32 +373,29 @@ def mission_problem(cfg: Config, prep: Prepared, filt: NavSolution, fs0: FilterS
     vg = np.asarray(jax.vmap(lambda t: discrete_gauss_markov_var(imu.gyroscope_random_walk, inv_tg, t))(jnp.asarray(T_int)))
     bias_sd = np.concatenate([np.repeat(np.sqrt(va)[:, None], 3, 1), np.repeat(np.sqrt(vg)[:, None], 3, 1)], 1)
     # GNSS factors at the keyframes
-    ants = [cfg.gnss.primary, cfg.gnss.secondary][: len(prep.roles)]
+    ants = [cfg.gnss.primary, cfg.gnss.secondary][: has.shape[1]]
     g_key, g_prm, g_L = [], {"lever": [], "y": [], "omega": [], "dt_off": []}, []
     for a, ant in enumerate(ants):
         sel = np.nonzero(has[key_ev, a])[0]
-        if sel.size == 0:
+        keys, ys, ws = sel + 1, y[key_ev[sel], a], gyro[key_ev[sel]]
+        if ev.has0 is not None and ev.has0[a]:  # the first keyframe's own fix
+            keys = np.concatenate([[0], keys])
+            ys, ws = np.concatenate([ev.y0[a][None], ys]), np.concatenate([ev.gyro0[None], ws])
+        if keys.size == 0:
             continue
-        g_key.append(sel + 1)
-        g_prm["lever"].append(np.broadcast_to(np.asarray(ant.lever_arm_frd, float), (sel.size, 3)))
-        g_prm["y"].append(y[key_ev[sel], a])
-        g_prm["omega"].append(gyro[key_ev[sel]] - bg0[sel + 1])
-        g_prm["dt_off"].append(np.full(sel.size, cfg.gnss.time_offset_s))
+        g_key.append(keys)
+        g_prm["lever"].append(np.broadcast_to(np.asarray(ant.lever_arm_frd, float), (keys.size, 3)))
+        g_prm["y"].append(ys)
+        g_prm["omega"].append(ws - bg0[keys])
+        g_prm["dt_off"].append(np.full(keys.size, cfg.gnss.time_offset_s))
         sig = np.array([ant.sigma_horizontal, ant.sigma_horizontal, ant.sigma_vertical])
-        g_L.append(np.broadcast_to(np.diag(1.0 / sig), (sel.size, 3, 3)))
+        g_L.append(np.broadcast_to(np.diag(1.0 / sig), (keys.size, 3, 3)))
+    if not g_key:  # no GNSS factor (a stretch without fixes): empty arrays
+        g_key, g_L = [np.zeros(0, np.int64)], [np.zeros((0, 3, 3))]
+        g_prm = {"lever": [np.zeros((0, 3))], "y": [np.zeros((0, 3))], "omega": [np.zeros((0, 3))],
+                 "dt_off": [np.zeros(0)]}
     g_key = np.concatenate(g_key)
     order = np.argsort(g_key, kind="stable")
-    # prior on the first keyframe: the filter's initial state and covariance
-    Rf0 = np.asarray(fs0.x.R)
-    J = _to_gtsam_tangent(Rf0)
-    P0 = J @ np.asarray(fs0.P) @ J.T
-    prior = {
-        "T": np.asarray(se3.from_rt(jnp.asarray(Rf0), jnp.asarray(fs0.x.p))),
-        "v": np.asarray(fs0.x.v),
-        "b": np.concatenate([np.asarray(fs0.x.ba), np.asarray(fs0.x.bg)]),
-        "d0": np.zeros(15),
-        "sqrt_info": np.asarray(noise.Gaussian.covariance(jnp.asarray(P0)).sqrt_info),
-    }
     return MissionProblem(
         key_stamp=key_stamp,
         starts=bounds[:-1] + 1,
@@ -352,7 +415,7 @@ def mission_problem(cfg: Config, prep: Prepared, filt: NavSolution, fs0: FilterS
         gnss_L=np.concatenate(g_L)[order],
         prior=prior,
         n_antennas=len(ants),
-        origin_lla=np.asarray(prep.origin_lla),
+        origin_lla=np.asarray(origin_lla),
     )
 
 
@@ -625,6 +688,137 @@ def smooth_mission_fixed_lag(
         values=sol.values,
         windows=windows,
     )
+
+
+def _filter_from(filt: NavSolution, t0_ns: int) -> NavSolution:
+    """The epochs of ``filt`` from the last one at or before ``t0_ns`` on (initial values)."""
+    j = max(int(np.searchsorted(filt.stamp_ns, t0_ns, side="right")) - 1, 0)
+    return _slice_solution(filt, slice(j, None))
+
+
+_EPOCH_FIELDS = ("stamp_ns", "lla", "p_ned", "v_ned", "q_ned_frd", "accel_bias", "gyro_bias", "P")
+
+
+def _slice_solution(sol: NavSolution, sl: slice) -> NavSolution:
+    return dataclasses.replace(sol, **{f: getattr(sol, f)[sl] for f in _EPOCH_FIELDS})
+
+
+def _append_solution(a: NavSolution, b: NavSolution) -> NavSolution:
+    return dataclasses.replace(a, **{f: np.concatenate([getattr(a, f), getattr(b, f)]) for f in _EPOCH_FIELDS})
+
+
+def smooth_parts_fixed_lag(
+    cfg: Config,
+    parts,
+    fs0: FilterState,
+    options: FixedLag = FixedLag(),
+    summary: Optional[dict] = None,
+):
+    """`smooth_mission_fixed_lag` of a mission given in parts: ``parts`` yields ``(prep, filt)``
+    per part of the filter (:mod:`jaxslam.streaming`: consecutive timelines, each starting at
+    the previous one's end, and the filter's solution over each); ``fs0`` the filter's initial
+    state (or a function returning it, called when the first part has come). Yields the smoothed solution in parts (the keyframes reported so far), in time order.
+
+    Only the keyframes not yet reported are kept (their events and filter epochs): a window of
+    ``W`` keyframes runs once ``W + S`` keyframes are known (so that its step is ``S``, as in
+    the whole-mission loop), the keyframes of the events after the last fix wait for more data,
+    and at the end the loop finishes as `smooth_mission_fixed_lag` does (the last window ends at
+    the mission end; a mission of at most ``W`` keyframes is solved in one batch). With the
+    same keyframes the windows are those of `smooth_mission_fixed_lag` on the whole mission
+    (tested); keyframes filled into GNSS gaps are spaced by the median fix interval of the
+    keyframes in memory rather than of the whole mission. Memory: the events and filter epochs
+    since the oldest unreported keyframe; a GNSS outage holds them until the fixes return (its
+    keyframes are placed when the gap has ended: ~150 MB per hour of outage at 200 Hz IMU).
+    ``summary`` (a dict) receives the
+    totals of `SmootherResult` (cost, initial_cost, iterations, result, n_keyframes, windows)."""
+    W, S = options.window, options.step
+    gap = cfg.smoother.max_keyframe_gap_s
+    tot = {"cost": 0.0, "initial_cost": 0.0, "iterations": 0, "result": "converged", "n_keyframes": 0,
+           "count": 0, "stats": {"n": 0, "nnz": 0, "keyframes": 0, "bytes": 0}}
+    st = {"buf": None, "filt": None, "prior": None, "init": None, "origin": None}
+
+    def solve_window(prob, k0, k1, pad):
+        graph, values = _window_graph(prob, k0, k1, st["prior"], st["init"], pad=pad)
+        sol = solve(graph, values, options.solver)
+        w = window_stats(graph, values)
+        tot["stats"] = {k: max(tot["stats"][k], w[k]) for k in tot["stats"]}
+        tot["count"] += 1
+        tot["cost"] += float(sol.cost)
+        tot["initial_cost"] += float(sol.initial_cost)
+        tot["iterations"] += int(sol.iterations)
+        if sol.result != "converged":
+            tot["result"] = sol.result
+        return graph, sol
+
+    def run(final: bool):
+        buf = st["buf"]
+        fixes = np.nonzero(buf.has.any(axis=1))[0]
+        if not final:
+            if fixes.size == 0:
+                return
+            buf = buf.upto(int(fixes[-1]))  # the tail after the last fix waits for more data
+        if final:
+            key_ev = fill_keyframe_gaps(buf.stamp_ns, fixes, buf.t0_ns, gap)
+        else:  # the buffer ends at its last fix: the intervals up to it, that fix a keyframe
+            key_ev = np.union1d(fill_keyframe_gaps(buf.stamp_ns, fixes[:-1], buf.t0_ns, gap), fixes[-1:])
+        n_key = key_ev.size + 1
+        if not final and n_key < W + S:
+            return
+        prob = events_problem(cfg, st["origin"], buf, key_ev, st["filt"], st["prior"])
+        out = []
+        s = 0
+        if final and tot["count"] == 0 and n_key <= W:  # a short mission: one batch
+            graph, sol = solve_window(prob, 0, n_key, False)
+            out.append((slice(0, n_key), sol.values, chain_marginals(graph, sol.values), n_key))
+            s = n_key
+        while s < n_key:
+            if not final and s + W + S > n_key:
+                break
+            if s + W > n_key:  # (at the end, if the gap filling left fewer than W keyframes)
+                graph, sol = solve_window(prob, s, n_key, False)
+                out.append((slice(s, n_key), sol.values, chain_marginals(graph, sol.values), n_key - s))
+                s = n_key
+                break
+            graph, sol = solve_window(prob, s, s + W, True)
+            step = W if s + W >= n_key else min(S, n_key - W - s)
+            out.append((slice(s, s + step), sol.values, chain_marginals(graph, sol.values), step))
+            if s + W >= n_key:
+                s = n_key
+                break
+            st["prior"] = _marginal_prior(graph, sol.values, step)
+            T, v, b = (np.asarray(sol.values[k]) for k in (POSE3, VEL, BIAS))
+            st["init"] = {"T": T[step:], "v": v[step:], "b": b[step:]}
+            s += step
+        if out:
+            stamps = np.concatenate([prob.key_stamp[sl] for sl, *_ in out])
+            T = np.concatenate([np.asarray(vals[POSE3])[:m] for _, vals, _, m in out])
+            v = np.concatenate([np.asarray(vals[VEL])[:m] for _, vals, _, m in out])
+            b = np.concatenate([np.asarray(vals[BIAS])[:m] for _, vals, _, m in out])
+            C = np.concatenate([c[:m] for _, _, c, m in out])
+            tot["n_keyframes"] += stamps.size
+            part = _nav_solution(prob, stamps, T, v, b, C, st["filt"], {})
+            yield dataclasses.replace(part, counts={})
+        if not final and s > 0:  # forget what is reported: events and filter epochs up to keyframe s
+            st["buf"] = st["buf"].after(int(key_ev[s - 1]))
+            st["filt"] = _filter_from(st["filt"], st["buf"].t0_ns)
+
+    for prep, filt in parts:
+        ev = Events.of(prep)
+        if st["buf"] is None:
+            st.update(buf=ev, filt=filt, prior=filter_prior(fs0() if callable(fs0) else fs0),
+                      origin=np.asarray(prep.origin_lla))
+        else:
+            if ev.t0_ns != int(st["buf"].stamp_ns[-1]):
+                raise ValueError(f"part starts at {ev.t0_ns} ns, not at the previous part's end {int(st['buf'].stamp_ns[-1])} ns")
+            st["buf"] = st["buf"].append(ev)
+            st["filt"] = _append_solution(st["filt"], filt)
+        yield from run(final=False)
+    if st["buf"] is not None:
+        yield from run(final=True)
+    if summary is not None:
+        stats = tot.pop("stats")
+        windows = {"count": tot.pop("count"), "window": W, "step": S, **{f"max_{k}": v for k, v in stats.items()}}
+        summary.update(tot, windows=windows)
 
 
 # ----------------------------------------------------------------------------- marginals
