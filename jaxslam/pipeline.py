@@ -380,7 +380,8 @@ def uses_epoch_engine(cfg: Config, core: nav.FilterCore) -> bool:
     return core.epochs is not None and engine == "epochs" and cfg.filter.covariance_interval_s > 0.0
 
 
-def _epoch_runner(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams, tl: Timeline, C: int):
+def _epoch_runner(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams, tl: Timeline, C: int,
+                  floor: Optional[dict] = None):
     """``run(fs, chunk) -> RunOutput`` over :mod:`jaxslam.filters.nav_epochs` (equal to
     ``_run_chunk`` with ``core``, the deferred ESKF or the preintegrated UKF-M): epoch length, flush rows and records per epoch are
     the largest any of the mission's chunks needs (a first pass over the chunks' layouts, one
@@ -392,7 +393,7 @@ def _epoch_runner(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams
     from jaxslam.filters import nav_epochs
 
     kw = dict(interval_s=cfg.filter.covariance_interval_s, mode=params.mode, yaw_aiding=params.yaw_aiding)
-    shape = dict(epoch_len=1, n_segments=1, n_records=1, n_epochs=1)
+    shape = dict(epoch_len=1, n_segments=1, n_records=1, n_epochs=1) if floor is None else dict(floor)
     for s in range(0, tl.shape[0], C):
         lay = nav_epochs.build_epoch_layout(_pad_blocks(tl.arrays(s, s + C), C), **kw)
         shape = dict(epoch_len=max(shape["epoch_len"], int(lay.dt.shape[1])),
@@ -401,6 +402,8 @@ def _epoch_runner(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams
                      n_epochs=max(shape["n_epochs"], int(lay.dt.shape[0])))
         del lay
     shape["n_epochs"] = -(-shape["n_epochs"] // EPOCH_MULTIPLE) * EPOCH_MULTIPLE
+    if floor is not None:  # the caller's running maximum (jaxslam.streaming: one shape for all parts)
+        floor.update(shape)
     engine = _run_epochs_chunk_ukfm if core.name == "ukfm" else _run_epochs_chunk
 
     def run(fs, chunk):
@@ -408,6 +411,7 @@ def _epoch_runner(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams
         lay = nav_epochs.build_epoch_layout(_pad_blocks(chunk, C), **kw, **shape)
         return engine(core, params, fs, lay), np.asarray(lay.diag_slot)
 
+    run.shape = shape
     return run
 
 
@@ -459,13 +463,15 @@ def run_filter(
 
 
 def filter_timeline(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams, tl: Timeline, fs0,
-                    chunk_blocks: int = CHUNK_BLOCKS, bar=None):
+                    chunk_blocks: int = CHUNK_BLOCKS, bar=None, epoch_shape: Optional[dict] = None):
     """Run the filter from ``fs0`` (the state at ``tl.t0_ns``) over every block of ``tl``.
 
     Returns ``(x_blocks, P_blocks, streams, fs)``: the block-end states and covariances (host
     arrays, leading axis B), per stream the attempted updates (:func:`_attempted_updates`) and
     the filter state after the last block (device arrays; a later timeline that starts at
-    that block's end continues from it: :mod:`jaxslam.streaming`). bar: a tqdm bar advanced per chunk."""
+    that block's end continues from it: :mod:`jaxslam.streaming`). bar: a tqdm bar advanced per chunk.
+    epoch_shape: a dict, the epoch engine's compiled shape at least this large and updated to the
+    one used (parts of one mission share it); empty or None: this timeline's own."""
     fs = fs0
     n_blocks = tl.shape[0]
     # chunk length: a power of two up to chunk_blocks, so missions of any length reuse a
@@ -476,7 +482,9 @@ def filter_timeline(cfg: Config, core: nav.FilterCore, params: nav.NavFilterPara
     # hour of 200 Hz IMU for the few slots in 40 that hold a fix)
     xs, Ps = [], []
     diags: list[list[dict]] = []
-    run_epochs = _epoch_runner(cfg, core, params, tl, C) if uses_epoch_engine(cfg, core) else None
+    run_epochs = _epoch_runner(cfg, core, params, tl, C, epoch_shape or None) if uses_epoch_engine(cfg, core) else None
+    if epoch_shape is not None and run_epochs is not None and not epoch_shape:
+        epoch_shape.update(run_epochs.shape)
 
     def collect(out, slot, s: int, m: int) -> None:  # host copies of one chunk's results
         diags.append([_attempted_updates(d, tl.slot_stamp_ns[s : s + m], m, slot) for d in out.diag])

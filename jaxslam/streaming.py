@@ -219,6 +219,7 @@ def filter_parts(
 
         bar = tqdm(desc=f"{ftype} {source}", unit="epoch", leave=False, disable=None)
     n_part, K = 0, 0
+    epoch_shape: dict = {}  # the epoch engine's compiled shape, the largest so far
     held = None  # the latest part, yielded when the next one exists or the input ended
     try:
         while True:
@@ -246,7 +247,8 @@ def filter_parts(
                         state["fs0"] = pipeline.initial_filter_state(
                             prep, jnp.asarray(cfg.imu.initial_accel_bias), jnp.asarray(cfg.imu.initial_gyro_bias))
                 fs_start = fs
-                x_blocks, P_blocks, streams, fs = pipeline.filter_timeline(cfg, core, params, tl, fs, chunk_blocks, bar)
+                x_blocks, P_blocks, streams, fs = pipeline.filter_timeline(cfg, core, params, tl, fs, chunk_blocks, bar,
+                                                                           epoch_shape)
                 stand_in = MissionLog(
                     source=source,
                     imu=ImuSamples(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), topic=imu_topic),
