@@ -105,15 +105,10 @@ def ahrs_yaw(log: MissionLog, cfg: Config, rate_hz: float, first: int = 0,
     most ``orientation_yaw_rate_hz`` (every m-th sample with a valid orientation, starting with
     the ``first``-th: a later segment of a mission continues the decimation). Raises InputError
     naming the topic when the messages carry no orientation (``required``; else: none)."""
-    from jaxslam.io.errors import InputError
-
     q = log.imu.q_ned_frd
-    ok = np.zeros(log.imu.n, bool) if q is None else np.all(np.isfinite(np.asarray(q)), axis=1)
+    ok = orientation_valid(log)
     if not ok.any() and required:
-        raise InputError(
-            "imu.orientation_yaw_sigma_deg is set but no IMU message carries an orientation "
-            "(orientation_covariance[0] = -1 in every message)", file=log.source, topic=log.imu.topic,
-            field="orientation", kind="schema")
+        raise no_orientation_error(log.source, log.imu.topic)
     idx = np.nonzero(ok)[0]
     idx = idx[int(first) :: ahrs_yaw_every(cfg, rate_hz)]
     if idx.size == 0:
@@ -127,6 +122,22 @@ def ahrs_yaw(log: MissionLog, cfg: Config, rate_hz: float, first: int = 0,
     y = np.zeros((idx.size, 3))
     y[:, 0] = yaw
     return np.asarray(log.imu.stamp_ns)[idx], y, np.full((idx.size, 3, 3), np.nan)
+
+
+def orientation_valid(log: MissionLog) -> np.ndarray:
+    """(N,) bool: the IMU samples whose message carries an orientation (the AHRS yaw source)."""
+    q = log.imu.q_ned_frd
+    return np.zeros(log.imu.n, bool) if q is None else np.all(np.isfinite(np.asarray(q)), axis=1)
+
+
+def no_orientation_error(source, topic):
+    """The InputError of AHRS yaw aiding configured on a log without any IMU orientation."""
+    from jaxslam.io.errors import InputError
+
+    return InputError(
+        "imu.orientation_yaw_sigma_deg is set but no IMU message carries an orientation "
+        "(orientation_covariance[0] = -1 in every message)", file=source, topic=topic,
+        field="orientation", kind="schema")
 
 
 def ahrs_yaw_every(cfg: Config, rate_hz: float) -> int:

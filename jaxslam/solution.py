@@ -12,7 +12,10 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["ERROR_STATE", "SensorDiagnostics", "NavSolution"]
+__all__ = ["ERROR_STATE", "EPOCH_FIELDS", "SensorDiagnostics", "NavSolution"]
+
+#: the NavSolution fields with one row per epoch (leading axis N)
+EPOCH_FIELDS = ("stamp_ns", "lla", "p_ned", "v_ned", "q_ned_frd", "accel_bias", "gyro_bias", "P")
 
 ERROR_STATE = (
     "error-state order (15): [0:3] position error NED (m), [3:6] velocity error NED (m/s), "

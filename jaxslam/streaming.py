@@ -41,7 +41,7 @@ from jaxslam.filters.timeline import build_timeline
 from jaxslam.io.mcap_reader import add_counts
 from jaxslam.measurements import GnssFixes, ImuSamples, MissionLog
 from jaxslam.models.alignment import AlignmentError
-from jaxslam.solution import NavSolution, SensorDiagnostics
+from jaxslam.solution import EPOCH_FIELDS, NavSolution, SensorDiagnostics
 
 __all__ = ["add_counts", "concat_logs", "concat_solutions", "filter_segments"]
 
@@ -127,19 +127,14 @@ def _segment_inputs(log: MissionLog, cfg: Config, a: pipeline.Aligned, yaw_first
                          log.source, fx.n, fx.topic)
     if a.yaw_stream:
         streams.append(pipeline.ahrs_yaw(log, cfg, a.imu_rate_hz, yaw_first, required=False))
-        q = log.imu.q_ned_frd
-        n_ok = 0 if q is None else int(np.all(np.isfinite(np.asarray(q)), axis=1).sum())
-        m = pipeline.ahrs_yaw_every(cfg, a.imu_rate_hz)
-        yaw_first = (yaw_first - n_ok) % m
+        yaw_first = _next_yaw_phase(log, cfg, a, yaw_first)
     return _Inputs(np.asarray(log.imu.stamp_ns), gyro, accel, streams), yaw_first, unused
 
 
-def _first_yaw_phase(log: MissionLog, cfg: Config, a: pipeline.Aligned) -> int:
-    if not a.yaw_stream:
-        return 0
-    q = log.imu.q_ned_frd
-    n_ok = 0 if q is None else int(np.all(np.isfinite(np.asarray(q)), axis=1).sum())
-    return (-n_ok) % pipeline.ahrs_yaw_every(cfg, a.imu_rate_hz)
+def _next_yaw_phase(log: MissionLog, cfg: Config, a: pipeline.Aligned, first: int) -> int:
+    """The AHRS yaw decimation's ``first`` for the segment after ``log`` (whose was ``first``)."""
+    n_ok = int(pipeline.orientation_valid(log).sum())
+    return (first - n_ok) % pipeline.ahrs_yaw_every(cfg, a.imu_rate_hz)
 
 
 #: the alignment of the first segments is accepted once the log read reaches this far past its
@@ -208,7 +203,7 @@ def filter_parts(
     start = al.start_index
     params = fs = None
     counts = first_log.counts
-    yaw_first = _first_yaw_phase(first_log, cfg, a)
+    yaw_first = _next_yaw_phase(first_log, cfg, a, 0) if a.yaw_stream else 0
     n_yaw = pending.streams[-1][0].size if a.yaw_stream else 0
     source, imu_topic = first_log.source, first_log.imu.topic
     del first_log
@@ -281,12 +276,7 @@ def filter_parts(
                 extra = add_counts(extra, {topic: {"outside_imu_span": int(stamps.size)}})
             part = dataclasses.replace(part, counts=add_counts(part.counts, extra))
         if a.yaw_stream and n_yaw == 0:
-            from jaxslam.io.errors import InputError
-
-            raise InputError(
-                "imu.orientation_yaw_sigma_deg is set but no IMU message carries an orientation "
-                "(orientation_covariance[0] = -1 in every message)", file=source, topic=imu_topic,
-                field="orientation", kind="schema")
+            raise pipeline.no_orientation_error(source, imu_topic)
         yield prep, part
     finally:
         if bar is not None:
@@ -294,18 +284,14 @@ def filter_parts(
 
 
 def _drop_first(sol: NavSolution) -> NavSolution:
-    arrays = {f: getattr(sol, f)[1:] for f in ("stamp_ns", "lla", "p_ned", "v_ned", "q_ned_frd", "accel_bias", "gyro_bias", "P")}
-    return dataclasses.replace(sol, **arrays)
+    return dataclasses.replace(sol, **{f: getattr(sol, f)[1:] for f in EPOCH_FIELDS})
 
 
 def concat_solutions(parts: list[NavSolution]) -> NavSolution:
     """The parts of :func:`filter_segments` as one solution (arrays and diagnostics concatenated,
     counts added, log-likelihoods summed; ``extra`` of the last part)."""
     first = parts[0]
-    arrays = {
-        f: np.concatenate([getattr(p, f) for p in parts])
-        for f in ("stamp_ns", "lla", "p_ned", "v_ned", "q_ned_frd", "accel_bias", "gyro_bias", "P")
-    }
+    arrays = {f: np.concatenate([getattr(p, f) for p in parts]) for f in EPOCH_FIELDS}
     sensors = {}
     for name, s0 in first.sensors.items():
         ss = [p.sensors[name] for p in parts]

@@ -22,12 +22,12 @@ from typing import Optional
 import numpy as np
 
 from jaxslam.io.outputs import CSV_COLUMNS, estimates_arrays, position_sigma_stats, trajectory_csv_text
-from jaxslam.solution import NavSolution, SensorDiagnostics
+from jaxslam.solution import EPOCH_FIELDS, NavSolution, SensorDiagnostics
 
 __all__ = ["SolutionStream", "EPOCH_ARRAYS"]
 
 #: the per-epoch arrays of estimates.npz (streamed to disk)
-EPOCH_ARRAYS = ("stamp_ns", "lla", "p_ned", "v_ned", "q_ned_frd", "accel_bias", "gyro_bias", "P")
+EPOCH_ARRAYS = EPOCH_FIELDS
 _DTYPES = {"stamp_ns": np.int64}
 
 

@@ -70,7 +70,7 @@ from jaxslam.smoother import imu_factors, noise
 from jaxslam.smoother.graph import POSE3, FactorData, FactorKind, Factors, Graph, Values
 from jaxslam.smoother.preintegration import PreintegrationParams, TangentPreintegration, integrate_intervals
 from jaxslam.smoother.solver import LevenbergMarquardt, solve
-from jaxslam.solution import NavSolution
+from jaxslam.solution import EPOCH_FIELDS, NavSolution
 
 __all__ = [
     "SmootherResult",
@@ -696,15 +696,14 @@ def _filter_from(filt: NavSolution, t0_ns: int) -> NavSolution:
     return _slice_solution(filt, slice(j, None))
 
 
-_EPOCH_FIELDS = ("stamp_ns", "lla", "p_ned", "v_ned", "q_ned_frd", "accel_bias", "gyro_bias", "P")
 
 
 def _slice_solution(sol: NavSolution, sl: slice) -> NavSolution:
-    return dataclasses.replace(sol, **{f: getattr(sol, f)[sl] for f in _EPOCH_FIELDS})
+    return dataclasses.replace(sol, **{f: getattr(sol, f)[sl] for f in EPOCH_FIELDS})
 
 
 def _append_solution(a: NavSolution, b: NavSolution) -> NavSolution:
-    return dataclasses.replace(a, **{f: np.concatenate([getattr(a, f), getattr(b, f)]) for f in _EPOCH_FIELDS})
+    return dataclasses.replace(a, **{f: np.concatenate([getattr(a, f), getattr(b, f)]) for f in EPOCH_FIELDS})
 
 
 def smooth_parts_fixed_lag(
