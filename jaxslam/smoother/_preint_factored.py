@@ -123,6 +123,9 @@ def _coeffs(x: Array) -> tuple[Array, Array, Array, Array, Array]:
     x2 = jnp.where(small, 1.0, x)
     t = jnp.sqrt(x2)
     half, ch = sincos(0.5 * t)
+    # stored once: XLA would recompute the sincos inside every fusion that reads it (one per
+    # coefficient below)
+    half, ch = _keep(half), _keep(ch)
     s = 2.0 * half * ch
     cot_h = ch / half
     A = jnp.where(small, 1 - x / 6 + x**2 / 120 - x**3 / 5040 + x**4 / 362880 - x**5 / 39916800, s / t)
@@ -164,7 +167,10 @@ def _so3_mats(theta: Array) -> tuple[Array, Array, Array, Array]:
     ``Exp = (1-Bx) I + A[t]x + B t t^T``, ``J_r = (1-Cx) I - B[t]x + C t t^T``,
     ``J_r^-1 = (1-Dx) I + [t]x/2 + D t t^T``."""
     x = _dot(theta, theta)
-    A, B, C, D, dD = _coeffs(x)
+    # the coefficients stored once (`_keep`): else their sqrt / sincos / divisions are evaluated
+    # again inside the fusion of each matrix entry that reads them (27 of them); bit-identical,
+    # 10^5 samples ~10 % faster (interleaved in one process, 2026-12-25)
+    A, B, C, D, dD = (_keep(k) for k in _coeffs(x))
     I, W, TT = _eye_like(x), _skew(theta), _outer(theta, theta)
     R = (1 - B * x) * I + A * W + B * TT
     Jr = (1 - C * x) * I - B * W + C * TT
