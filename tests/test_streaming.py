@@ -161,6 +161,7 @@ def test_segmented_reprocess_writes_what_the_whole_log_path_writes(mission, tmp_
         base, filter=dataclasses.replace(base.filter, type="eskf"),
         smoother=dataclasses.replace(base.smoother, mode="fixed_lag", window_keyframes=60, step_keyframes=30))
     whole = reprocess_mission(path, tmp_path / "whole", cfg, share=True)
+    assert "segmented" not in whole  # a short log is read whole by default
     save_config(cfg, tmp_path / "cfg.yaml")
     rc = main(["reprocess", str(path), "-o", str(tmp_path / "seg"), "-c", str(tmp_path / "cfg.yaml"),
                "--share", "--segment-minutes", "1", "--quiet"])
@@ -206,3 +207,45 @@ def test_segmented_reprocess_writes_what_the_whole_log_path_writes(mission, tmp_
     assert "truncated" in str(err.value).lower() or "damaged" in str(err.value).lower()
     assert not (tmp_path / "bad").exists()
     assert not any(p.name.startswith(".bad") or p.name.startswith("bad") for p in tmp_path.iterdir())
+
+
+def test_long_logs_are_segmented_automatically_when_the_results_are_the_same(mission, tmp_path, monkeypatch):
+    """``reprocess_mission``'s default ``segment_s=None``: segments of ``AUTO_SEGMENT_S`` for a
+    log longer than ``AUTO_SEGMENT_AFTER_S`` (from the MCAP summary) with the fixed-lag smoother
+    (or none) and no side-scan topic; the whole log with the batch smoother, with a side-scan
+    topic, for a short log, or when asked (``WHOLE_LOG``). Thresholds lowered for a 300 s log;
+    the automatic run writes what the whole-log run writes (npz entries to 1e-7)."""
+    from jaxslam.batch import runner
+    from jaxslam.io.mcap_reader import DEFAULT_TOPICS
+
+    path, log = mission
+    dur = runner.log_duration_s(path)
+    span = (int(log.imu.stamp_ns[-1]) - int(log.imu.stamp_ns[0])) * 1e-9
+    assert dur == pytest.approx(span, abs=1.0)
+    assert runner.log_duration_s(tmp_path / "missing.mcap") is None
+    base = Config()
+    fixed = dataclasses.replace(
+        base, filter=dataclasses.replace(base.filter, type="eskf"),
+        smoother=dataclasses.replace(base.smoother, mode="fixed_lag", window_keyframes=60, step_keyframes=30))
+    batch = dataclasses.replace(fixed, smoother=dataclasses.replace(fixed.smoother, mode="batch"))
+    with_sonar = dataclasses.replace(fixed, sonar=dataclasses.replace(fixed.sonar, topic=DEFAULT_TOPICS["imu"]))
+    assert runner.auto_segment_s(path, fixed) is None  # 300 s < 2 h
+    monkeypatch.setattr(runner, "AUTO_SEGMENT_AFTER_S", 200.0)
+    monkeypatch.setattr(runner, "AUTO_SEGMENT_S", 60.0)
+    assert runner.auto_segment_s(path, fixed) == 60.0
+    assert runner.auto_segment_s(path, batch) is None
+    assert runner.auto_segment_s(path, batch, smooth=False) == 60.0
+    assert runner.auto_segment_s(path, with_sonar) is None
+
+    auto = runner.reprocess_mission(path, tmp_path / "auto", fixed)
+    whole = runner.reprocess_mission(path, tmp_path / "whole", fixed, segment_s=runner.WHOLE_LOG)
+    assert auto["segmented"] == {"segment_s": 60.0, "report_epoch_spacing_s": 2.0, "automatic": True}
+    assert "segmented" not in whole
+    for name in ("estimates.npz", "estimates_smoothed.npz"):
+        with np.load(tmp_path / "whole" / name) as a, np.load(tmp_path / "auto" / name) as b:
+            assert list(a.keys()) == list(b.keys())
+            for k in a.keys():
+                if a[k].dtype.kind == "f":
+                    np.testing.assert_allclose(b[k], a[k], rtol=1e-6, atol=1e-7, err_msg=f"{name}:{k}")
+                else:
+                    np.testing.assert_array_equal(b[k], a[k], err_msg=f"{name}:{k}")

@@ -279,6 +279,62 @@ def _sonar_outputs(write, folder, *, stage, cfg, mission) -> dict:
         return {**stage.summary, "error": f"outputs: {type(e).__name__}: {e}"}
 
 
+#: missions longer than this (s, from the MCAP summary's message times) are reprocessed in
+#: segments of :data:`AUTO_SEGMENT_S` when that gives the same results (see :func:`auto_segment_s`)
+AUTO_SEGMENT_AFTER_S = 2.0 * 3600.0
+AUTO_SEGMENT_S = 20.0 * 60.0
+#: ``segment_s`` value that asks for the whole log at once whatever its length
+WHOLE_LOG = 0.0
+
+
+def log_duration_s(mission: os.PathLike | str) -> Optional[float]:
+    """The span of the message log times (s) in the summary section of the MCAP ``mission``
+    (file or rosbag2 folder), or None when it cannot be had without reading the file (no
+    summary or statistics, not an MCAP, a damaged summary: the reader reports that)."""
+    from mcap.reader import make_reader
+
+    from jaxslam.io.mcap_reader import resolve_mcap_path
+    from jaxslam.io.rosbag1 import is_ros1_bag
+
+    try:
+        if Path(mission).is_file() and is_ros1_bag(mission):
+            return None
+        with open(resolve_mcap_path(mission), "rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # noqa: BLE001 - best effort: the read itself reports damage precisely
+        return None
+    st = None if summary is None else summary.statistics
+    if st is None or st.message_count == 0:
+        return None
+    return (int(st.message_end_time) - int(st.message_start_time)) * 1e-9
+
+
+def auto_segment_s(mission: os.PathLike | str, cfg, smooth: bool = True) -> Optional[float]:
+    """``segment_s`` for :func:`reprocess_mission` left to choose: :data:`AUTO_SEGMENT_S` for a
+    log longer than :data:`AUTO_SEGMENT_AFTER_S` whose segmented reprocessing writes what the
+    whole-log path writes (an MCAP without the side-scan topic, the fixed-lag smoother or none:
+    ``tests/test_streaming.py``), else None (the whole log). A long log with the batch smoother
+    stays whole (its optimum is over the whole mission) and the log says how to bound memory."""
+    dur = log_duration_s(mission)
+    if dur is None or dur <= AUTO_SEGMENT_AFTER_S:
+        return None
+    lg = logging.getLogger("jaxslam.reprocess")
+    if smooth and cfg.smoother.mode != "fixed_lag":
+        lg.info("%s: %.1f h of log with smoother.mode %r: the whole log is held in memory "
+                "(smoother.mode fixed_lag, or --segment-minutes, reprocesses it in bounded memory)",
+                mission, dur / 3600.0, cfg.smoother.mode)
+        return None
+    from jaxslam.sonar.mission import mission_has_topic
+
+    if cfg.sonar.topic and mission_has_topic(mission, cfg.sonar.topic):
+        lg.info("%s: %.1f h of log with side-scan pings: read whole (the segmented path has no "
+                "side-scan stage)", mission, dur / 3600.0)
+        return None
+    lg.info("%s: %.1f h of log: reprocessed in segments of %g min (bounded memory; "
+            "--segment-minutes 0 reads it whole)", mission, dur / 3600.0, AUTO_SEGMENT_S / 60.0)
+    return AUTO_SEGMENT_S
+
+
 def reprocess_mission(
     mission: os.PathLike | str,
     out: os.PathLike | str,
@@ -302,11 +358,17 @@ def reprocess_mission(
 
     mission_label: the mission as recorded in summary.json (default: ``mission`` as given).
     segment_s: read and process the log in segments of this many seconds of header stamps
-    (:func:`reprocess_mission_segmented`: bounded memory); None: the whole log at once."""
-    if segment_s is not None:
+    (:func:`reprocess_mission_segmented`: bounded memory); :data:`WHOLE_LOG` (0): the whole log
+    at once; None: chosen by :func:`auto_segment_s` (segments for a long log when that writes
+    the same results, else the whole log)."""
+    automatic = segment_s is None
+    if automatic:
+        segment_s = auto_segment_s(mission, cfg, smooth)
+    if segment_s is not None and segment_s != WHOLE_LOG:
         return reprocess_mission_segmented(
             mission, out, cfg, segment_s=segment_s, config_path=config_path, report=report, share=share,
-            progress=progress, mission_label=mission_label, t_start=t_start, smooth=smooth)
+            progress=progress, mission_label=mission_label, t_start=t_start, smooth=smooth,
+            automatic=automatic)
     from jaxslam.batch.jit_memory import release_heap
     from jaxslam.io.outputs import write_outputs
     from jaxslam.pipeline import prepare, run_filter
@@ -396,6 +458,7 @@ def reprocess_mission_segmented(
     mission_label: Optional[str] = None,
     t_start: Optional[float] = None,
     smooth: bool = True,
+    automatic: bool = False,
 ) -> dict:
     """:func:`reprocess_mission` in bounded memory, for missions of many hours: the MCAP read in
     segments of ``segment_s`` seconds (:func:`jaxslam.io.mcap_reader.read_mission_segments`),
@@ -500,7 +563,8 @@ def reprocess_mission_segmented(
             gnss_topics={r.split("_", 1)[1]: t for r, t in zip(first_part["roles"], first_part["topics"])},
         )
         summary.update(whole)
-        summary["segmented"] = {"segment_s": float(segment_s), "report_epoch_spacing_s": 2.0}
+        summary["segmented"] = {"segment_s": float(segment_s), "report_epoch_spacing_s": 2.0,
+                                "automatic": bool(automatic)}
         if smooth:
             summary["smoother"] = {
                 "keyframes": summary_sm.get("n_keyframes"),
@@ -548,7 +612,7 @@ class MissionTask:
     cache_dir: Optional[str] = None
     progress: bool = False
     smooth: bool = True
-    segment_s: Optional[float] = None  # bounded-memory segmented reprocessing (reprocess_mission)
+    segment_s: Optional[float] = None  # reprocess_mission's: None automatic, 0 the whole log, else segments (s)
 
 
 def _error_record(task: MissionTask, exc: BaseException, seconds: float) -> dict:

@@ -82,8 +82,10 @@ def register(subparsers) -> None:
         help=(
             "bounded memory for long missions: read, filter, smooth (fixed-lag, the smoother "
             "section's window and step) and write the log M minutes of stamps at a time "
-            "(MCAP only); the same outputs, the reports drawn from one epoch per 2 s "
-            "(default: the whole log at once)"
+            "(MCAP only); the same outputs, the reports drawn from one epoch per 2 s; 0: the "
+            "whole log at once (default: segments of 20 min for a log over 2 h when that writes "
+            "the same results: smoother.mode fixed_lag or --no-smooth, no side-scan topic; "
+            "else the whole log)"
         ),
     )
     p.add_argument(
@@ -139,10 +141,10 @@ def _segment_s(args: argparse.Namespace):
     m = args.segment_minutes
     if m is None:
         return None
-    if not (m > 0 and m < float("inf")):
+    if not (m >= 0 and m < float("inf")):
         from jaxslam.config import ConfigError
 
-        raise ConfigError(f"--segment-minutes must be a finite number > 0, got {m:g}")
+        raise ConfigError(f"--segment-minutes must be a finite number >= 0 (0: the whole log), got {m:g}")
     return 60.0 * float(m)
 
 
