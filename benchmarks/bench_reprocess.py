@@ -17,6 +17,9 @@ What is measured
   ``smoother.mode`` (``--smoother batch|fixed_lag``; default batch, the configuration default;
   fixed_lag is the bounded-memory mode for long missions). The UKF-M is run on the same file in
   the same run as the peer and the ratio printed.
+* **Other lengths**: the first 99 / 98 / 97 % of the same mission reprocessed after it in the
+  same process (ESKF, batch smoother): missions of other lengths in the same shape buckets,
+  which should compile nothing (XLA compilations counted) and cost what the warm run costs.
 * **Deadlock guard**: the ESKF run again in a child process with ``JAXSLAM_XLA_CPU_POOL=default``
   (XLA's own intra-op pool instead of :mod:`jaxslam.runtime`'s one-thread pool): the ratio is
   what the guard costs.
@@ -101,6 +104,39 @@ def mission_end_to_end(mcap: Path, work: Path, filt: str, smoother: str = "batch
         "html_s": warm.get("report_html"),
         "realtime_x": s["duration_s"] / warm["seconds"],
     }
+
+
+def other_lengths(mcap: Path, work: Path, fractions=(0.99, 0.98, 0.97)) -> list[dict]:
+    """The first ``fractions`` of the mission ``mcap`` (already reprocessed in this process by
+    :func:`mission_end_to_end`: its computations compiled) reprocessed end to end with the ESKF
+    and the batch smoother: missions of other lengths in the same shape buckets
+    (`jaxslam.shapes.bucket`) should lower and compile nothing (issue 5: "missions of different
+    lengths do not trigger a compilation each"). Reported per mission: keyframes and their
+    bucket, XLA compilations, seconds."""
+    from jaxslam.batch import reprocess_mission
+    from jaxslam.config import Config
+    from jaxslam.io.mcap_reader import read_mission
+    from jaxslam.io.mcap_writer import write_mission_mcap
+    from jaxslam.shapes import bucket
+
+    c0 = Config()
+    cfg = dataclasses.replace(c0, filter=dataclasses.replace(c0.filter, type="eskf"),
+                              smoother=dataclasses.replace(c0.smoother, mode="batch"))
+    log = read_mission(mcap)
+    span = (int(log.imu.stamp_ns[-1]) - int(log.imu.stamp_ns[0])) * 1e-9
+    rows = []
+    for f in fractions:
+        path = work / f"head{int(round(f * 100))}.mcap"
+        write_mission_mcap(path, log.head(f * span))
+        with CompileCounter() as cc:
+            t0 = time.perf_counter()
+            s = reprocess_mission(path, work / path.stem, cfg, share=True)
+            sec = time.perf_counter() - t0
+        n = s["smoother"]["keyframes"]
+        rows.append({"fraction": f, "duration_s": s["duration_s"], "keyframes": n, "bucket": bucket(n),
+                     "xla_compiles": cc.count, "compile_s": cc.seconds, "seconds": sec,
+                     "smoother_s": s["timings"].get("smoother")})
+    return rows
 
 
 def mission_end_to_end_default_pool(mcap: Path, work: Path, smoother: str, timeout_s: float) -> dict:
@@ -325,6 +361,14 @@ def main(argv=None) -> int:
                      ("xla_compiles_warm", "compiles warm")],
               title=f"one mission end to end (read, filter, {smoother} smoother, outputs)")
         print(f"ukfm / eskf warm time: {rows[1]['warm_s'] / rows[0]['warm_s']:.2f}")
+        lrows = other_lengths(long, work)
+        for r in lrows:
+            emit({"bench": "other_lengths", **r})
+        table(lrows, [("fraction", "of the mission"), ("duration_s", "mission s"), ("keyframes", "keyframes"),
+                      ("bucket", "bucket"), ("xla_compiles", "compiles"), ("compile_s", "compile s"),
+                      ("seconds", "seconds"), ("smoother_s", "smoother s")],
+              title=f"missions of other lengths after the first (ESKF + batch smoother; first warm "
+                    f"{rows[0]['warm_s']:.2f} s, smoother {rows[0]['smoother_s']:.2f} s)")
         if rows[2]["hung"]:
             print("eskf with XLA's default intra-op pool: killed after the timeout (deadlocked?)")
         else:

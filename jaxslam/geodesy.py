@@ -22,6 +22,7 @@ Inertial and Multisensor Integrated Navigation* (2nd ed.) ch. 2 for the frames.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 __all__ = [
@@ -70,7 +71,7 @@ _M = OMEGA_EARTH**2 * WGS84_A**2 * WGS84_B / WGS84_GM
 # |h| << a; the third is margin. Fixed count: no data-dependent control flow under jit.
 _BOWRING_ITERS = 3
 
-_P_NED_ENU = jnp.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_P_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
 def wrap_lon_deg(lon: Float[Array, "..."]) -> Float[Array, "..."]:
@@ -173,25 +174,37 @@ def ned_to_lla(ned: Float[Array, "3"], origin_lla: Float[Array, "3"]) -> Float[A
     return ecef_to_geodetic(ned_to_ecef(ned, origin_lla))
 
 
+def _xnp(x):
+    """numpy for numpy input (the I/O boundary: the MCAP reader and writer convert whole
+    columns, and eager jax ops there would compile once per column length), else jax.numpy."""
+    return np if isinstance(x, (np.ndarray, list, tuple, float, int)) else jnp
+
+
 def ned_to_enu(x: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-    """NED vector -> ENU vector: ``(e, n, u) = (x_e, x_n, -x_d)``. Leading axes allowed."""
-    x = jnp.asarray(x)
-    return jnp.stack([x[..., 1], x[..., 0], -x[..., 2]], axis=-1)
+    """NED vector -> ENU vector: ``(e, n, u) = (x_e, x_n, -x_d)``. Leading axes allowed
+    (numpy in, numpy out)."""
+    xp = _xnp(x)
+    x = xp.asarray(x)
+    return xp.stack([x[..., 1], x[..., 0], -x[..., 2]], axis=-1)
 
 
 def enu_to_ned(x: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-    """ENU vector -> NED vector: ``(n, e, d) = (x_n, x_e, -x_u)``. Leading axes allowed."""
-    x = jnp.asarray(x)
-    return jnp.stack([x[..., 1], x[..., 0], -x[..., 2]], axis=-1)
+    """ENU vector -> NED vector: ``(n, e, d) = (x_n, x_e, -x_u)``. Leading axes allowed
+    (numpy in, numpy out)."""
+    xp = _xnp(x)
+    x = xp.asarray(x)
+    return xp.stack([x[..., 1], x[..., 0], -x[..., 2]], axis=-1)
 
 
 def cov_enu_to_ned(C: Float[Array, "... 3 3"]) -> Float[Array, "... 3 3"]:
     """ENU covariance (m^2) -> NED covariance: ``T C T^T`` with the permutation-sign ``T``.
 
-    ``T`` is its own inverse, so :func:`cov_ned_to_enu` is the same map. Leading axes allowed.
+    ``T`` is its own inverse, so :func:`cov_ned_to_enu` is the same map. Leading axes allowed
+    (numpy in, numpy out).
     """
-    C = jnp.asarray(C)
-    T = _P_NED_ENU.astype(C.dtype)
+    xp = _xnp(C)
+    C = xp.asarray(C)
+    T = xp.asarray(_P_NED_ENU).astype(C.dtype)
     return T @ C @ T.T
 
 

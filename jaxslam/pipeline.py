@@ -31,6 +31,7 @@ from jaxslam.lie import euler, so3
 from jaxslam.measurements import MissionLog
 from jaxslam.models import alignment as _alignment
 from jaxslam.models import ins
+from jaxslam.shapes import rowwise
 from jaxslam.solution import NavSolution, SensorDiagnostics
 
 __all__ = [
@@ -50,6 +51,7 @@ __all__ = [
 
 CHUNK_BLOCKS = 1024  # blocks per compiled chunk (~100 s at 10 Hz output)
 EPOCH_MULTIPLE = 64  # GNSS epochs per chunk of the ESKF epoch engine: a multiple of this
+RECORDS_MIN = 4  # output records per GNSS epoch of the epoch engine: at least this, a power of two
 _K_QUANTUM = 8  # block length is padded to a multiple of this, so missions share compilations
 
 _ROLES = ("gnss_primary", "gnss_secondary")
@@ -84,7 +86,7 @@ _from_quat = jax.jit(jax.vmap(so3.from_quat))
 
 def _fixes_ned(log: MissionLog, origin: np.ndarray, role: str):
     fx = log.gnss[role.split("_", 1)[1]]
-    y = np.asarray(_lla_to_ned(jnp.asarray(fx.lla), jnp.asarray(origin))) if fx.n else np.zeros((0, 3))
+    y = rowwise(_lla_to_ned, fx.lla, shared=(jnp.asarray(origin),)) if fx.n else np.zeros((0, 3))
     return fx.stamp_ns, y, fx.cov_ned
 
 
@@ -413,6 +415,10 @@ def _epoch_runner(cfg: Config, core: nav.FilterCore, params: nav.NavFilterParams
                      n_epochs=max(shape["n_epochs"], int(lay.dt.shape[0])))
         del lay
     shape["n_epochs"] = -(-shape["n_epochs"] // EPOCH_MULTIPLE) * EPOCH_MULTIPLE
+    # output blocks per epoch: 2 at 10 Hz output / 5 Hz GNSS, more where an epoch spans a gap
+    # or the tail after the last fix - data, not rates: a power of two >= RECORDS_MIN, so that
+    # missions logged at the same rates share the compilation (records are gathers: cheap)
+    shape["n_records"] = max(RECORDS_MIN, 1 << (shape["n_records"] - 1).bit_length())
     if floor is not None:  # the caller's running maximum (jaxslam.streaming: one shape for all parts)
         floor.update(shape)
     engine = _run_epochs_chunk_ukfm if core.name == "ukfm" else _run_epochs_chunk
@@ -499,8 +505,10 @@ def filter_timeline(cfg: Config, core: nav.FilterCore, params: nav.NavFilterPara
 
     def collect(out, slot, s: int, m: int) -> None:  # host copies of one chunk's results
         diags.append([_attempted_updates(d, tl.slot_stamp_ns[s : s + m], m, slot) for d in out.diag])
-        xs.append(jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out.states.x))
-        Ps.append(np.asarray(out.states.P[:m]))
+        # host arrays first, then the slice: a device slice of the last chunk's length m would
+        # compile per mission length
+        xs.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:m], out.states.x))
+        Ps.append(np.asarray(out.states.P)[:m])
         if bar is not None:
             bar.update(m)
 
@@ -559,8 +567,8 @@ def _solution(log, cfg, prep, params, fs0, x_blocks, P_blocks, streams, ftype, s
     allst = FilterState(x=x, P=np.concatenate([np.asarray(fs0.P)[None], P_blocks]))
     stamps = np.concatenate([[tl.t0_ns], tl.block_stamp_ns]).astype(np.int64)
     R = allst.x.R
-    q = np.asarray(_to_quat(jnp.asarray(R)))
-    lla = np.asarray(_ned_to_lla(jnp.asarray(allst.x.p), jnp.asarray(prep.origin_lla)))
+    q = rowwise(_to_quat, R)
+    lla = rowwise(_ned_to_lla, allst.x.p, shared=(jnp.asarray(prep.origin_lla),))
     # diagnostics per stream
     names = list(prep.roles)
     dofs = [3] * len(names)

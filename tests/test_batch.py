@@ -153,6 +153,42 @@ def test_resume_skips_done_missions_and_retries_failed(first_batch, missions, tm
     assert res.records[0]["skipped"] is False and res.records[0]["status"] == "ok"
 
 
+def test_a_mission_of_another_length_pays_no_compilation(first_batch, missions, tmp_path):
+    """Issue 5, compile once: after the first batch (40 s missions), the first 39.5 s of m0
+    (another IMU count, fix count and keyframe count, in the same shape buckets:
+    `jaxslam.shapes.bucket`) is reprocessed end to end - read, filter, batch smoother, every
+    output - without lowering or compiling a single XLA computation (JAX's monitoring events,
+    which fire for every lowering, persistent-cache hits included). Before the smoother's graph
+    was padded to a keyframe bucket, such a mission compiled ~45 computations (~10 s)."""
+    import jax
+
+    from jaxslam.io.mcap_writer import write_mission_mcap
+    from jaxslam.sim import load_scenario, simulate_mission
+    from jaxslam.smoother.mission import keyframe_bucket
+
+    sc = load_scenario(ROOT / "examples" / "survey_sim.yaml")
+    log = simulate_mission(dataclasses.replace(sc, duration_s=40.0, static_s=15.0), SEEDS[0]).head(39.5)
+    path = write_mission_mcap(tmp_path / "short.mcap", log)
+    events = []
+
+    def listener(event, duration, **_):
+        if event in ("/jax/core/compile/jaxpr_to_mlir_module_duration", "/jax/core/compile/backend_compile_duration"):
+            events.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        res = run_batch([path], tmp_path / "out", CFG, workers=1, cache_dir=missions["cache"], progress=False)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert [r["status"] for r in res.records] == ["ok"]
+    summary = json.loads((tmp_path / "out" / "short" / "summary.json").read_text())
+    first = json.loads((first_batch[0] / "m0" / "summary.json").read_text())
+    n, n0 = summary["smoother"]["keyframes"], first["smoother"]["keyframes"]
+    assert n < n0 and keyframe_bucket(n) == keyframe_bucket(n0)
+    assert summary["imu"]["samples_read"] < first["imu"]["samples_read"]
+    assert len(events) == 0, f"{len(events)} lowerings / compilations for a mission of another length"
+
+
 def test_two_workers_and_ray_give_identical_estimates(first_batch, missions, tmp_path, capsys):
     out1, _ = first_batch
     out2 = tmp_path / "pool"

@@ -100,7 +100,8 @@ def test_fixed_lag_memory_bounded_by_window(runs):
     assert fl.windows["max_n"] == 15 * W and fl.windows["max_keyframes"] == W
     # while the batch graph grows with the mission
     full = mission.window_stats(batch.graph, batch.values)
-    assert full["n"] == 15 * batch.n_keyframes and full["bytes"] > 2.5 * fl.windows["max_bytes"]
+    # (the batch graph is padded to a keyframe bucket: shared compilations across mission lengths)
+    assert full["n"] == 15 * mission.keyframe_bucket(batch.n_keyframes) and full["bytes"] > 2.5 * fl.windows["max_bytes"]
 
 
 def test_reprocess_smoother_section_selects_fixed_lag(runs, tmp_path):

@@ -66,6 +66,7 @@ from jaxslam.filters.eskf import FilterState
 from jaxslam.lie import se3, slerp, so3
 from jaxslam.models.discretize import discrete_gauss_markov_var
 from jaxslam.pipeline import Prepared  # noqa: F401  (type of `prep`)
+from jaxslam.shapes import bucket, pad_rows, rowwise
 from jaxslam.smoother import imu_factors, noise
 from jaxslam.smoother.graph import POSE3, FactorData, FactorKind, Factors, Graph, Values
 from jaxslam.smoother.preintegration import PreintegrationParams, TangentPreintegration, integrate_intervals
@@ -130,6 +131,9 @@ def _integrate(pparams, bias_hat, acc, gyro, dt, mask):
     return integrate_intervals(TangentPreintegration.integrate, pparams, bias_hat, acc, gyro, dt, mask)
 
 
+_gm_var = jax.jit(jax.vmap(discrete_gauss_markov_var, in_axes=(None, None, 0)))
+
+
 @jax.jit
 def _imu_noise(pims) -> noise.Gaussian:
     return jax.vmap(imu_factors.imu_factor_noise)(pims)
@@ -139,8 +143,10 @@ def _imu_noise(pims) -> noise.Gaussian:
 class SmootherResult:
     """solution: keyframe states and covariances; cost / initial_cost / iterations / result of
     the batch solve (fixed-lag: sums over the windows, ``result`` the worst); graph / values: the
-    mission graph and its optimum (fixed-lag: the last window's); windows: fixed-lag statistics
-    (`window_stats` of the windows, their count), ``None`` for the batch."""
+    mission graph and its optimum (fixed-lag: the last window's; batch: padded to
+    `keyframe_bucket` keyframes, the first ``n_keyframes`` being the mission's, see
+    `_window_graph`); windows: fixed-lag statistics (`window_stats` of the windows, their
+    count), ``None`` for the batch."""
 
     solution: NavSolution
     cost: float
@@ -230,14 +236,29 @@ def _from_gtsam_tangent_cov(R: np.ndarray, C: np.ndarray) -> np.ndarray:
     return np.einsum("nij,njk,nlk->nil", Jinv, C, Jinv, optimize=True)
 
 
+def keyframe_bucket(n: int) -> int:
+    """The keyframe count ``>= n`` a batch mission graph is padded to (`jaxslam.shapes.bucket`:
+    4 sizes per octave, at most 25 % padding). Missions of different lengths then share the
+    compilations of the graph's linearisation, retraction, solver steps and products
+    (`smooth_mission`) instead of paying ~10 s each (issue 5: a survey season's missions differ
+    in length)."""
+    return bucket(n)
+
+
+@jax.jit
+def _slerp_rotations(q0, q1, w):
+    return jax.vmap(lambda a, b, t: so3.from_quat(slerp(a, b, t)))(q0, q1, w)
+
+
 def _interp_states(sol: NavSolution, stamps: np.ndarray):
-    """Filter states at ``stamps`` (linear in p, v, biases; slerp in attitude)."""
+    """Filter states at ``stamps`` (linear in p, v, biases; slerp in attitude; the slerp on
+    :func:`keyframe_bucket` rows, one compilation for missions of similar length)."""
     t = sol.stamp_ns
     j = np.clip(np.searchsorted(t, stamps, side="right") - 1, 0, t.size - 2)
     w = ((stamps - t[j]) / (t[j + 1] - t[j])).astype(float)
     lin = lambda a: a[j] + w[:, None] * (a[j + 1] - a[j])  # noqa: E731
-    q = np.asarray(jax.vmap(slerp)(jnp.asarray(sol.q_ned_frd[j]), jnp.asarray(sol.q_ned_frd[j + 1]), jnp.asarray(w)))
-    R = np.asarray(jax.vmap(so3.from_quat)(jnp.asarray(q)))
+    q = np.asarray(sol.q_ned_frd)
+    R = rowwise(_slerp_rotations, q[j], q[j + 1], w)
     return R, lin(sol.p_ned), lin(sol.v_ned), lin(sol.accel_bias), lin(sol.gyro_bias)
 
 
@@ -369,8 +390,10 @@ def events_problem(cfg: Config, origin_lla: np.ndarray, ev: Events, key_ev: np.n
     T_int = np.diff(key_stamp) * 1e-9
     inv_ta = 0.0 if np.isinf(imu.accelerometer_bias_tau_s) else 1.0 / imu.accelerometer_bias_tau_s
     inv_tg = 0.0 if np.isinf(imu.gyroscope_bias_tau_s) else 1.0 / imu.gyroscope_bias_tau_s
-    va = np.asarray(jax.vmap(lambda t: discrete_gauss_markov_var(imu.accelerometer_random_walk, inv_ta, t))(jnp.asarray(T_int)))
-    vg = np.asarray(jax.vmap(lambda t: discrete_gauss_markov_var(imu.gyroscope_random_walk, inv_tg, t))(jnp.asarray(T_int)))
+    # one row per keyframe (the last a dummy): the bucket of the keyframe count, as the graph's
+    T_key = np.append(T_int, 0.0)
+    va = rowwise(lambda t: _gm_var(imu.accelerometer_random_walk, inv_ta, t), T_key)[:-1]
+    vg = rowwise(lambda t: _gm_var(imu.gyroscope_random_walk, inv_tg, t), T_key)[:-1]
     bias_sd = np.concatenate([np.repeat(np.sqrt(va)[:, None], 3, 1), np.repeat(np.sqrt(vg)[:, None], 3, 1)], 1)
     # GNSS factors at the keyframes
     ants = [cfg.gnss.primary, cfg.gnss.secondary][: has.shape[1]]
@@ -426,6 +449,7 @@ def _window_graph(
     prior: dict,
     init: Optional[dict] = None,
     pad: bool = False,
+    bucketed: bool = False,
 ) -> tuple[Graph, Values]:
     """Graph of keyframes ``k0 .. k1-1`` (local indices ``0 .. W-1``) with ``prior`` on the first.
 
@@ -433,10 +457,21 @@ def _window_graph(
     window's estimates), the filter's for the rest.  ``pad``: GNSS factors padded to
     ``n_antennas * W`` with zero-weight factors on keyframe 0 and the preintegration to exactly
     ``W - 1`` intervals, so all windows of one size share their compilation; otherwise (batch)
-    the interval count is padded to a power of two for preintegration only."""
+    the interval count is padded to a power of two for preintegration only.
+
+    ``bucketed`` (the batch graph): the graph has ``Wb = keyframe_bucket(W)`` keyframes, the
+    ``Wb - W`` after the mission's last decoupled from it: copies of the last keyframe, joined
+    to it by zero-weight IMU and bias factors (zero-length intervals), each with a unit prior at
+    its initial value, and the GNSS factors padded as with ``pad``. Their residuals and
+    steps are zero and their Hessian blocks do not touch the mission's, so the mission's optimum,
+    cost, iterations and marginals are those of the unpadded graph (to rounding), while missions
+    whose keyframe counts share a bucket share every compilation of the solve."""
     W = k1 - k0
+    Wb = keyframe_bucket(W) if bucketed else W
+    pad = pad or bucketed
     K = W - 1
-    Kp = K if pad else 1 << max(K - 1, 0).bit_length()
+    Kb = Wb - 1
+    Kp = Kb if pad else 1 << max(K - 1, 0).bit_length()
     ints = np.arange(k0, k1 - 1)
     lengths = np.concatenate([prob.lengths[ints], np.zeros(Kp - K, np.int64)])
     starts = np.concatenate([prob.starts[ints], np.zeros(Kp - K, np.int64)])
@@ -455,31 +490,37 @@ def _window_graph(
         jnp.asarray(np.where(mask, prob.dt[idx], 0.0)),
         jnp.asarray(mask),
     )
-    if Kp != K:
-        pims = jax.tree_util.tree_map(lambda a: a[:K], pims)
+    if Kp != Kb:
+        pims = jax.tree_util.tree_map(lambda a: a[:Kb], pims)
     # the graph vmaps over every leaf of a factor's params: give the shared
     # PreintegrationParams a leading axis too
     pims = type(pims)(
-        jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (K,) + jnp.shape(a)), prob.pparams),
+        jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (Kb,) + jnp.shape(a)), prob.pparams),
         pims.preint,
         pims.covariance,
     )
-    kk = np.arange(K)
+    kk = np.arange(Kb)
+    imu_noise = _imu_noise(pims)
+    inv_sd = 1.0 / prob.bias_sd[ints]
+    if Kb != K:  # zero-length padding intervals: zero weight (their covariance is zero)
+        live = np.arange(Kb) < K
+        imu_noise = noise.Gaussian(jnp.asarray(np.where(live[:, None, None], np.asarray(imu_noise.sqrt_info), 0.0)))
+        inv_sd = pad_rows(inv_sd, Kb, 0.0)
     imu_f = Factors(
-        imu_factors.IMU_FACTOR, np.stack([kk, kk, kk + 1, kk + 1, kk], 1), FactorData(pims, _imu_noise(pims))
+        imu_factors.IMU_FACTOR, np.stack([kk, kk, kk + 1, kk + 1, kk], 1), FactorData(pims, imu_noise)
     )
     bias_f = Factors.create(
         imu_factors.BIAS_BETWEEN_FACTOR,
         np.stack([kk, kk + 1], 1),
-        jnp.zeros((K, 6)),
-        noise.Gaussian(jnp.asarray(np.einsum("ki,ij->kij", 1.0 / prob.bias_sd[ints], np.eye(6)))),
+        jnp.zeros((Kb, 6)),
+        noise.Gaussian(jnp.asarray(np.einsum("ki,ij->kij", inv_sd, np.eye(6)))),
     )
     lo, hi = np.searchsorted(prob.gnss_key, [k0, k1])
     gk = prob.gnss_key[lo:hi] - k0
     gp = {k: v[lo:hi] for k, v in prob.gnss_prm.items()}
     gL = prob.gnss_L[lo:hi]
     if pad:
-        n_pad = prob.n_antennas * W - gk.size
+        n_pad = prob.n_antennas * Wb - gk.size
         gk = np.concatenate([gk, np.zeros(n_pad, np.int64)])
         gp = {k: np.concatenate([v, np.zeros((n_pad,) + v.shape[1:])]) for k, v in gp.items()}
         gL = np.concatenate([gL, np.zeros((n_pad, 3, 3))])  # zero weight: no cost, no information
@@ -492,13 +533,24 @@ def _window_graph(
         {k: jnp.asarray(prior[k])[None] for k in ("T", "v", "b", "d0")},
         noise.Gaussian(jnp.asarray(prior["sqrt_info"])[None]),
     )
-    graph = Graph([prior_f, imu_f, bias_f, gnss_f], {POSE3: W, VEL: W, BIAS: W})
-    T = np.array(_from_rt(jnp.asarray(prob.R[k0:k1]), jnp.asarray(prob.p[k0:k1])))
-    v = prob.v[k0:k1].copy()
-    b = prob.bias[k0:k1].copy()
+    factors = [prior_f, imu_f, bias_f, gnss_f]
+    # padding keyframes start as copies of the last one: every padding residual is exactly zero
+    T = np.array(_from_rt(jnp.asarray(pad_rows(prob.R[k0:k1], Wb, prob.R[k1 - 1])),
+                          jnp.asarray(pad_rows(prob.p[k0:k1], Wb, prob.p[k1 - 1]))))
+    v = pad_rows(prob.v[k0:k1], Wb, prob.v[k1 - 1])
+    b = pad_rows(prob.bias[k0:k1], Wb, prob.bias[k1 - 1])
     if init is not None:
         m = init["T"].shape[0]
         T[:m], v[:m], b[:m] = init["T"], init["v"], init["b"]
+    if bucketed:  # unit priors on the padding keyframes at their initial values (zero weight on the others)
+        kb = np.arange(Wb)
+        factors.append(Factors.create(
+            MARGINAL_PRIOR,
+            np.stack([kb, kb, kb], 1),
+            {"T": jnp.asarray(T), "v": jnp.asarray(v), "b": jnp.asarray(b), "d0": jnp.zeros((Wb, 15))},
+            noise.Gaussian(jnp.asarray(np.einsum("k,ij->kij", (kb >= W).astype(float), np.eye(15)))),
+        ))
+    graph = Graph(factors, {POSE3: Wb, VEL: Wb, BIAS: Wb})
     return graph, Values.create({POSE3: T, VEL: v, BIAS: b})
 
 
@@ -519,7 +571,7 @@ def _nav_solution(prob: MissionProblem, stamps, T, v, b, covs, filt: NavSolution
     T = np.asarray(T)
     R, p = T[:, :3, :3], T[:, :3, 3]
     P = _from_gtsam_tangent_cov(R, covs)
-    q, lla = (np.asarray(a) for a in _solution_arrays(jnp.asarray(T), jnp.asarray(prob.origin_lla)))
+    q, lla = rowwise(_solution_arrays, T, shared=(jnp.asarray(prob.origin_lla),))
     return NavSolution(
         stamp_ns=np.asarray(stamps),
         origin_lla=prob.origin_lla,
@@ -564,18 +616,19 @@ def smooth_mission(
     prob = mission_problem(cfg, prep, filt, fs0)
     timings["problem_s"] = time.perf_counter() - t_start
     t = time.perf_counter()
-    graph, values = _window_graph(prob, 0, prob.n_key, prob.prior)
+    n = prob.n_key
+    graph, values = _window_graph(prob, 0, n, prob.prior, bucketed=True)
     jax.block_until_ready(values)
     timings["preintegrate_build_s"] = time.perf_counter() - t
     t = time.perf_counter()
     sol = solve(graph, values, solver)
     timings["solve_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    covs = chain_marginals(graph, sol.values)
+    covs = chain_marginals(graph, sol.values)[:n]
     timings["marginals_s"] = time.perf_counter() - t
     t = time.perf_counter()
     out = _nav_solution(
-        prob, prob.key_stamp, sol.values[POSE3], sol.values[VEL], sol.values[BIAS], covs, filt,
+        prob, prob.key_stamp, *(np.asarray(sol.values[vt])[:n] for vt in (POSE3, VEL, BIAS)), covs, filt,
         {"cost": sol.cost, "initial_cost": sol.initial_cost, "iterations": sol.iterations},
     )
     timings["products_s"] = time.perf_counter() - t
