@@ -144,6 +144,19 @@ def test_fixed_lag_smoother_over_parts_equals_the_whole_mission(mission):
     assert summary["result"] == "converged"
 
 
+def _assert_same_estimates(whole: Path, other: Path) -> None:
+    """estimates.npz and estimates_smoothed.npz of two output folders: the same entries, floats
+    to the filters' rounding (1e-6 relative, 1e-7 absolute), the rest exactly."""
+    for name in ("estimates.npz", "estimates_smoothed.npz"):
+        with np.load(whole / name) as a, np.load(other / name) as b:
+            assert list(a.keys()) == list(b.keys())
+            for k in a.keys():
+                if a[k].dtype.kind == "f":
+                    np.testing.assert_allclose(b[k], a[k], rtol=1e-6, atol=1e-7, err_msg=f"{name}:{k}")
+                else:
+                    np.testing.assert_array_equal(b[k], a[k], err_msg=f"{name}:{k}")
+
+
 def test_segmented_reprocess_writes_what_the_whole_log_path_writes(mission, tmp_path):
     """``jaxslam reprocess --segment-minutes 1`` against the whole-log path on the same mission
     (ESKF, fixed-lag smoother of the same window): the same files, npz entries and values (to
@@ -171,14 +184,7 @@ def test_segmented_reprocess_writes_what_the_whole_log_path_writes(mission, tmp_
     seg = json.loads((tmp_path / "seg" / "summary.json").read_text())
     files = sorted(p.name for p in (tmp_path / "whole").iterdir())
     assert files == sorted(p.name for p in (tmp_path / "seg").iterdir())
-    for name in ("estimates.npz", "estimates_smoothed.npz"):
-        a, b = np.load(tmp_path / "whole" / name), np.load(tmp_path / "seg" / name)
-        assert list(a.keys()) == list(b.keys())
-        for k in a.keys():
-            if a[k].dtype.kind == "f":
-                np.testing.assert_allclose(b[k], a[k], rtol=1e-6, atol=1e-7, err_msg=f"{name}:{k}")
-            else:
-                np.testing.assert_array_equal(b[k], a[k], err_msg=f"{name}:{k}")
+    _assert_same_estimates(tmp_path / "whole", tmp_path / "seg")
     for name in ("trajectory.csv", "trajectory_smoothed.csv"):
         la = (tmp_path / "whole" / name).read_text().splitlines()
         lb = (tmp_path / "seg" / name).read_text().splitlines()
@@ -241,11 +247,4 @@ def test_long_logs_are_segmented_automatically_when_the_results_are_the_same(mis
     whole = runner.reprocess_mission(path, tmp_path / "whole", fixed, segment_s=runner.WHOLE_LOG)
     assert auto["segmented"] == {"segment_s": 60.0, "report_epoch_spacing_s": 2.0, "automatic": True}
     assert "segmented" not in whole
-    for name in ("estimates.npz", "estimates_smoothed.npz"):
-        with np.load(tmp_path / "whole" / name) as a, np.load(tmp_path / "auto" / name) as b:
-            assert list(a.keys()) == list(b.keys())
-            for k in a.keys():
-                if a[k].dtype.kind == "f":
-                    np.testing.assert_allclose(b[k], a[k], rtol=1e-6, atol=1e-7, err_msg=f"{name}:{k}")
-                else:
-                    np.testing.assert_array_equal(b[k], a[k], err_msg=f"{name}:{k}")
+    _assert_same_estimates(tmp_path / "whole", tmp_path / "auto")
