@@ -567,21 +567,23 @@ def _solution_arrays(T, origin):
     return q, lla
 
 
-def _nav_solution(prob: MissionProblem, stamps, T, v, b, covs, filt: NavSolution, extra: dict) -> NavSolution:
+def keyframe_fields(T, v, b, covs, origin_lla) -> dict:
+    """The per-epoch `NavSolution` fields but ``stamp_ns`` of keyframe states: poses ``T``
+    (n, 4, 4), velocities ``v`` (n, 3), biases ``b`` (n, 6) and joint marginals ``covs``
+    (n, 15, 15) in GTSAM's tangent, mapped to the error state (symmetrised)."""
     T = np.asarray(T)
-    R, p = T[:, :3, :3], T[:, :3, 3]
-    P = _from_gtsam_tangent_cov(R, covs)
-    q, lla = rowwise(_solution_arrays, T, shared=(jnp.asarray(prob.origin_lla),))
+    P = _from_gtsam_tangent_cov(T[:, :3, :3], covs)
+    q, lla = rowwise(_solution_arrays, T, shared=(jnp.asarray(origin_lla),))
+    b = np.asarray(b)
+    return {"lla": lla, "p_ned": T[:, :3, 3], "v_ned": np.asarray(v), "q_ned_frd": q, "accel_bias": b[:, :3],
+            "gyro_bias": b[:, 3:], "P": 0.5 * (P + np.swapaxes(P, 1, 2))}
+
+
+def _nav_solution(prob: MissionProblem, stamps, T, v, b, covs, filt: NavSolution, extra: dict) -> NavSolution:
     return NavSolution(
         stamp_ns=np.asarray(stamps),
         origin_lla=prob.origin_lla,
-        lla=lla,
-        p_ned=p,
-        v_ned=np.asarray(v),
-        q_ned_frd=q,
-        accel_bias=np.asarray(b)[:, :3],
-        gyro_bias=np.asarray(b)[:, 3:],
-        P=0.5 * (P + np.swapaxes(P, 1, 2)),
+        **keyframe_fields(T, v, b, covs, prob.origin_lla),
         sensors={},
         loglik=float("nan"),
         counts=filt.counts,

@@ -187,24 +187,15 @@ def _keyframe_pings(key_stamp: np.ndarray, ping_stamp: np.ndarray) -> tuple[np.n
 def _corrected_solution(smoothed, graph_nav: Graph, values: Values):
     from jaxslam.smoother import mission as M
 
-    from jaxslam.shapes import rowwise
-
     # the batch graph may be padded past the mission's keyframes (`M.keyframe_bucket`): the
     # first n are the mission's
     n = int(smoothed.n_keyframes)
     nav_values = Values({k: values.arrays[k] for k in (POSE3.name, M.VEL.name, M.BIAS.name)})
     covs = M.chain_marginals(graph_nav, nav_values)[:n]
     s = smoothed.solution
-    Tn = np.asarray(values[POSE3])[:n]
-    P = M._from_gtsam_tangent_cov(Tn[:, :3, :3], covs)
-    q, lla = rowwise(M._solution_arrays, Tn, shared=(jnp.asarray(s.origin_lla),))
-    b = np.asarray(values[M.BIAS])[:n]
-    sol = dataclasses.replace(
-        s, p_ned=Tn[:, :3, 3], q_ned_frd=q, lla=lla, v_ned=np.asarray(values[M.VEL])[:n],
-        accel_bias=b[:, :3], gyro_bias=b[:, 3:], P=0.5 * (P + np.swapaxes(P, 1, 2)),
-        extra={**s.extra, "loop_closures": True},
-    )
-    return sol
+    T, v, b = (np.asarray(values[vt])[:n] for vt in (POSE3, M.VEL, M.BIAS))
+    return dataclasses.replace(s, **M.keyframe_fields(T, v, b, covs, s.origin_lla),
+                               extra={**s.extra, "loop_closures": True})
 
 
 def sonar_stage(
