@@ -30,11 +30,12 @@ What is measured
   ``jaxslam.batch.run_batch``, each batch in a fresh driver process: first with 1 worker and an
   empty JAX compilation cache (the cold batch: its first mission compiles and fills the cache),
   then ``force`` reruns on 1 worker (in the driver) and 2 spawned workers, both loading the
-  compiled executables from the warm cache. Reported: batch
+  compiled executables from the warm cache (and the traced computations of the big functions
+  from the store beside it, `jaxslam.exported`). Reported: batch
   wall time, speed-up 2 vs 1 worker, and per mission seconds (the first mission of the cold batch
   against the others shows what compilation costs and that later missions do not pay it). A
-  worker's first mission still costs more with a warm cache (tracing, loading ~170 executables,
-  first imports: ~10 s here), once per worker process: the speed-up of n missions on 2 workers is
+  worker's first mission still costs more with a warm cache (loading ~110 executables, the
+  small functions' tracing, first imports: ~5 s here), once per worker process: the speed-up of n missions on 2 workers is
   bounded by ``(F + (n-1) m) / (F + (n/2-1) m)`` for a first mission F and the others m, printed
   next to it. It is therefore run for short (5 min) and realistic (30 min) missions.
 

@@ -20,12 +20,12 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.stats import chi2
 
-from jaxslam import geodesy, runtime
+from jaxslam import exported, geodesy, runtime
 from jaxslam.config import Config
 from jaxslam.filters import nav
 from jaxslam.filters.eskf import FilterState, PendingCov
+from jaxslam.filters.gaussian import chi2_threshold
 from jaxslam.filters.timeline import Timeline, build_timeline
 from jaxslam.lie import euler, so3
 from jaxslam.measurements import MissionLog
@@ -78,9 +78,10 @@ def _antenna_roles(log: MissionLog, cfg: Config) -> tuple[str, ...]:
     return tuple(roles)
 
 
-_lla_to_ned = jax.jit(jax.vmap(geodesy.lla_to_ned, in_axes=(0, None)))
-_ned_to_lla = jax.jit(jax.vmap(geodesy.ned_to_lla, in_axes=(0, None)))
-_to_quat = jax.jit(jax.vmap(so3.to_quat))
+# row-wise products, kept in `jaxslam.exported`'s store with the compilation cache
+_lla_to_ned = exported.Persistent(jax.jit(jax.vmap(geodesy.lla_to_ned, in_axes=(0, None))), "rows_lla_to_ned")
+_ned_to_lla = exported.Persistent(jax.jit(jax.vmap(geodesy.ned_to_lla, in_axes=(0, None))), "rows_ned_to_lla")
+_to_quat = exported.Persistent(jax.jit(jax.vmap(so3.to_quat)), "rows_to_quat")
 _from_quat = jax.jit(jax.vmap(so3.from_quat))
 
 
@@ -272,8 +273,8 @@ def nav_params(cfg: Config, prep: Prepared) -> nav.NavFilterParams:
     else:
         s_psi = 1.0
     p = cfg.filter.gating_probability
-    gate3 = np.inf if p >= 1.0 else float(chi2.ppf(p, 3))
-    gate1 = np.inf if p >= 1.0 else float(chi2.ppf(p, 1))
+    gate3 = np.inf if p >= 1.0 else chi2_threshold(3, p)
+    gate1 = np.inf if p >= 1.0 else chi2_threshold(1, p)
     gp = nav.GnssParams(
         lever_arm_frd=levers,
         sigma_h=sh,
@@ -368,6 +369,11 @@ def _run_chunk(core, params, fs0, arrays):
     return nav.run(core, params, fs0, arrays, checkpoint=False)
 
 
+# row i of every leaf: one executable for the carried state (eager indexing compiled two ops per
+# leaf shape in every new process)
+_tree_row = exported.Persistent(jax.jit(lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)), "tree_row")
+
+
 def _epochs_chunk(core, params, fs0, layout):
     from jaxslam.filters import nav_epochs
 
@@ -376,10 +382,14 @@ def _epochs_chunk(core, params, fs0, layout):
     return nav_epochs.run_epochs(params, fs0, layout, core=core, slot_diag=False)
 
 
-_run_epochs_chunk = jax.jit(_epochs_chunk)
+# kept traced in `jaxslam.exported`'s store when the compilation cache is on (a batch worker's
+# first mission then skips tracing and lowering the engine: ~2 s)
+_run_epochs_chunk = exported.Persistent(jax.jit(_epochs_chunk), "filter_epochs")
 # the UKF-M's sigma-point products without XLA:CPU's YNNPACK fusions (`runtime.NO_YNN_FUSIONS`):
 # interleaved in one process, 300 s mission, run_filter 0.415 -> 0.337 s (ESKF: 0.171 / 0.175)
-_run_epochs_chunk_ukfm = jax.jit(_epochs_chunk, compiler_options=runtime.NO_YNN_FUSIONS)
+_run_epochs_chunk_ukfm = exported.Persistent(
+    jax.jit(_epochs_chunk, compiler_options=runtime.NO_YNN_FUSIONS), "filter_epochs_ukfm",
+    compiler_options=runtime.NO_YNN_FUSIONS)
 
 
 def uses_epoch_engine(cfg: Config, core: nav.FilterCore) -> bool:
@@ -523,7 +533,7 @@ def filter_timeline(cfg: Config, core: nav.FilterCore, params: nav.NavFilterPara
             out, slot = run_epochs(fs, chunk)
         else:
             out, slot = _run_chunk(core, params, fs, _pad_blocks(chunk, C)), None
-        fs = jax.tree_util.tree_map(lambda a: a[m - 1], out.states)
+        fs = _tree_row(out.states, m - 1)
         if in_flight is not None:
             collect(*in_flight)
         in_flight = (out, slot, s, m)

@@ -53,10 +53,10 @@ class SensorDiagnostics:
 
     def nis_band(self, prob: float = 0.95) -> tuple[float, float]:
         """Two-sided chi-square band of a single NIS value with ``dof`` degrees of freedom."""
-        from scipy.stats import chi2
+        from jaxslam.filters.gaussian import chi2_threshold
 
         lo = (1.0 - prob) / 2.0
-        return float(chi2.ppf(lo, self.dof)), float(chi2.ppf(1.0 - lo, self.dof))
+        return chi2_threshold(self.dof, lo), chi2_threshold(self.dof, 1.0 - lo)
 
     def summary(self, prob: float = 0.95) -> dict:
         lo, hi = self.nis_band(prob)

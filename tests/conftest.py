@@ -76,6 +76,12 @@ def _no_leaked_compilation_cache():
         jax.config.update("jax_compilation_cache_dir", None)
         _cc.reset_cache()
         pytest.fail(f"the test left the JAX compilation cache on ({leaked})")
+    from jaxslam import exported
+
+    if exported.store_dir() is not None:  # on with the cache (batch.enable_compilation_cache)
+        left = exported.store_dir()
+        exported.disable()
+        pytest.fail(f"the test left the store of exported computations on ({left})")
     import sys
 
     if "ray._raylet" in sys.modules:  # ray's native libraries next to jaxlib's: later compiles abort

@@ -189,6 +189,38 @@ def test_a_mission_of_another_length_pays_no_compilation(first_batch, missions, 
     assert len(events) == 0, f"{len(events)} lowerings / compilations for a mission of another length"
 
 
+def test_a_fresh_worker_process_traces_none_of_the_big_functions(first_batch, missions, tmp_path):
+    """Issue 5, a worker's first mission: a fresh process with the cache of the first batch
+    (which stored the exported filter engine, smoother linearisation and preintegration beside
+    the compiled executables: `jaxslam.exported`) reprocesses m0 without tracing those three
+    functions (JAX's trace events name every function it traces), loading them from the
+    store, and writes estimates bit-identical to the first batch's."""
+    script = textwrap.dedent(f"""
+        import json, jax
+        traced = []
+        jax.monitoring.register_event_duration_secs_listener(
+            lambda e, d, **kw: traced.append(kw.get("fun_name")) if e.endswith("jaxpr_trace_duration") else None)
+        import dataclasses
+        from jaxslam import exported
+        from jaxslam.batch import run_batch
+        from jaxslam.config import Config
+        cfg = dataclasses.replace(Config(), filter=dataclasses.replace(Config().filter, type="eskf"))
+        r = run_batch([{str(missions["m0"][0])!r}], {str(tmp_path / "out")!r}, cfg, workers=1,
+                      cache_dir={str(missions["cache"])!r}, progress=False)
+        print(json.dumps({{"status": r.records[0]["status"], "traced": traced, "stats": exported.stats()}}))
+    """)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["status"] == "ok"
+    assert res["stats"]["loaded"] >= 3 and res["stats"]["exported"] == 0, res["stats"]
+    big = {"_epochs_chunk", "graph_linearize", "_integrate"}
+    assert not big & set(res["traced"]), sorted(big & set(res["traced"]))
+    assert len(res["traced"]) > 0  # the listener sees the small functions it still traces
+    _assert_same_estimates(first_batch[0] / "m0", tmp_path / "out" / "m0")
+
+
 def test_two_workers_and_ray_give_identical_estimates(first_batch, missions, tmp_path, capsys):
     out1, _ = first_batch
     out2 = tmp_path / "pool"

@@ -426,6 +426,10 @@ def test_gaussian_helpers_against_scipy():
     np.testing.assert_allclose(gs.nis(jnp.asarray(nu), jnp.asarray(S)),
                                nu @ np.linalg.solve(S, nu), rtol=1e-12)
     assert gs.chi2_threshold(3, 0.999) == pytest.approx(16.2662361962381, rel=1e-12)
+    # computed from scipy.special (no scipy.stats import): bit-identical to scipy.stats' ppf
+    for dof in (1, 2, 3, 6, 15, 600, 12000):
+        for q in (0.0005, 0.025, 0.5, 0.95, 0.975, 0.99, 0.9999):
+            assert gs.chi2_threshold(dof, q) == float(scipy.stats.chi2.ppf(q, dof)), (dof, q)
     np.testing.assert_allclose(gs.chi2_sf(jnp.asarray(7.81472790325118), 3), 0.05, rtol=1e-10)
     np.testing.assert_allclose(gs.safe_cholesky(jnp.asarray(S)), np.linalg.cholesky(S),
                                rtol=1e-12, atol=1e-14)

@@ -21,7 +21,9 @@ after every finished mission, so an interrupted batch leaves a valid index of wh
 * **Compile once**: every worker enables JAX's persistent compilation cache
   (:func:`enable_compilation_cache`, default folder :func:`default_cache_dir`); with the
   pipeline's fixed chunk shapes a mission of any length reuses the compiled chunk, and a new
-  worker process loads it from the cache instead of compiling.
+  worker process loads it from the cache instead of compiling. Beside it (``<cache>/exported``)
+  :mod:`jaxslam.exported` keeps the traced computations of the big functions (filter engine,
+  smoother linearisation and preintegration), which a new worker loads instead of tracing.
 * **No oversubscription**: spawned workers get native thread pools (BLAS, OpenMP) of
   ``cpus // workers`` threads each unless the environment sets them (:func:`worker_thread_env`).
 
@@ -90,8 +92,13 @@ def enable_compilation_cache(cache_dir: Optional[os.PathLike | str]) -> None:
         return
     import jax
 
+    from jaxslam import exported
+
     Path(cache_dir).mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", os.fspath(cache_dir))
+    # the traced computations of the big top-level functions beside it (a worker's first
+    # mission skips tracing and lowering them; see jaxslam.exported)
+    exported.enable(Path(cache_dir) / "exported")
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
@@ -112,10 +119,13 @@ def compilation_cache(cache_dir: Optional[os.PathLike | str]):
     import jax
     from jax._src import compilation_cache as _cc  # reset_cache: no public equivalent
 
+    from jaxslam import exported
+
     prev = {k: getattr(jax.config, k) for k in _CACHE_KEYS}
     if prev["jax_compilation_cache_dir"] == os.fspath(cache_dir):  # already on (a worker process)
         yield
         return
+    prev_store = exported.store_dir()
     _cc.reset_cache()
     enable_compilation_cache(cache_dir)
     try:
@@ -123,6 +133,7 @@ def compilation_cache(cache_dir: Optional[os.PathLike | str]):
     finally:
         for k, v in prev.items():
             jax.config.update(k, v)
+        exported.enable(prev_store)
         _cc.reset_cache()
 
 

@@ -133,13 +133,15 @@ def gaussian_loglik(nu: Float[Array, " l"], S: Float[Array, "l l"]) -> Float[Arr
 
 
 def chi2_threshold(dof: int, prob: float = 0.99) -> float:
-    """Host-side gate threshold: the ``prob`` quantile of chi2(``dof``) (SciPy ``ppf``).
+    """Host-side gate threshold: the ``prob`` quantile of chi2(``dof``).
 
     JAX has no chi-square quantile; thresholds are set-up constants, so this runs once on the host
-    (e.g. ``chi2_threshold(3, 0.999) = 16.27``)."""
-    from scipy.stats import chi2  # local import: SciPy is only needed for set-up
+    (e.g. ``chi2_threshold(3, 0.999) = 16.27``). Computed as ``scipy.stats.chi2.ppf`` computes it,
+    ``2 * gammaincinv(dof / 2, prob)`` (bit-identical, ``tests/test_gaussian.py``), from
+    ``scipy.special``: importing ``scipy.stats`` costs every worker process ~0.7 s more."""
+    from scipy.special import gammaincinv  # local import: SciPy is only needed for set-up
 
-    return float(chi2.ppf(prob, dof))
+    return float(2.0 * gammaincinv(dof / 2.0, prob))
 
 
 def chi2_sf(x: Float[Array, "..."], dof: int | Array) -> Float[Array, "..."]:

@@ -119,7 +119,10 @@ def _euler_fns():
         C = J @ P_att @ J.T
         return jnp.sqrt(jnp.maximum(jnp.diagonal(C), 0.0))
 
-    return jax.jit(jax.vmap(rpy)), jax.jit(jax.vmap(sigma))
+    from jaxslam import exported
+
+    return (exported.Persistent(jax.jit(jax.vmap(rpy)), "rows_euler"),
+            exported.Persistent(jax.jit(jax.vmap(sigma)), "rows_euler_sigma"))
 
 
 _EULER_FNS = None

@@ -16,7 +16,6 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
-from scipy.spatial.transform import Rotation
 
 from jaxslam.lie import _numerics as nm
 
@@ -178,15 +177,21 @@ def between_log(A: Float[Array, "N 4 4"], B: Float[Array, "N 4 4"]) -> Float[Arr
 
 def _reference_so3_exp(w: np.ndarray) -> np.ndarray:
     """scipy ``Rotation.from_rotvec(w).as_matrix()``."""
+    from scipy.spatial.transform import Rotation  # reference only: not imported with the kernels
+
     return Rotation.from_rotvec(np.array(w, dtype=np.float64)).as_matrix()
 
 
 def _reference_so3_log(R: np.ndarray) -> np.ndarray:
     """scipy ``Rotation.from_matrix(R).as_rotvec()``."""
+    from scipy.spatial.transform import Rotation  # reference only: not imported with the kernels
+
     return Rotation.from_matrix(np.array(R, dtype=np.float64)).as_rotvec()
 
 
 def _reference_so3_between_log(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation  # reference only: not imported with the kernels
+
     return (Rotation.from_matrix(Ra).inv() * Rotation.from_matrix(Rb)).as_rotvec()
 
 

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from jaxslam import exported
 from jaxslam.lie import se2, se3
 from jaxslam.smoother.noise import AbstractRobustLoss, Gaussian
 
@@ -329,29 +330,29 @@ class Graph:
         h_src, h_dst, g_dst = [], [], []
         for src, dst, gd in per_group:
             order = np.argsort(dst, kind="stable")
-            h_src.append(jnp.asarray(src[order], dtype=jnp.int32))
-            h_dst.append(jnp.asarray(dst[order], dtype=jnp.int32))
-            g_dst.append(jnp.asarray(gd, dtype=jnp.int32))
+            h_src.append(_int32(src[order]))
+            h_dst.append(_int32(dst[order]))
+            g_dst.append(_int32(gd))
         tangent = []
         for vt in self.var_types:
             off = offsets[vt.name].copy()
             off[off < 0] = n
-            tangent.append(jnp.asarray(off, dtype=jnp.int32))
+            tangent.append(_int32(off))
         self.index = GraphIndex(
             kinds=tuple(f.kind for f in self.factors),
             var_types=self.var_types,
             n=n,
             nnz=self.nnz,
             ids=tuple(
-                tuple(jnp.asarray(f.ids[:, k], dtype=jnp.int32) for k in range(f.ids.shape[1]))
+                tuple(_int32(f.ids[:, k]) for k in range(f.ids.shape[1]))
                 for f in self.factors
             ),
             h_src=tuple(h_src),
             h_dst=tuple(h_dst),
             g_dst=tuple(g_dst),
             tangent=tuple(tangent),
-            rows=jnp.asarray(self.indices, dtype=jnp.int32),
-            cols=jnp.asarray(col_of, dtype=jnp.int32),
+            rows=_int32(self.indices),
+            cols=_int32(col_of),
         )
 
     def _pattern(self):
@@ -508,6 +509,12 @@ class Graph:
         return (L + L.T - sp.diags(H_data[self.diag_pos])).tocsc()
 
 
+def _int32(a) -> jax.Array:
+    """Host index array as an int32 device array (converted by numpy: an eager
+    ``jnp.asarray(a, dtype=int32)`` compiles a conversion per shape in every new process)."""
+    return jnp.asarray(np.asarray(a, dtype=np.int32))
+
+
 def _gather(values: Values, index: GraphIndex, g: int) -> tuple:
     kind = index.kinds[g]
     return tuple(values[vt][ids] for vt, ids in zip(kind.var_types, index.ids[g]))
@@ -522,10 +529,12 @@ def graph_cost(index: GraphIndex, data: tuple, values: Values) -> Float[Array, "
     return total
 
 
+@functools.partial(exported.Persistent, name="graph_linearize", static_nonarrays=True)
 @eqx.filter_jit
 def graph_linearize(index: GraphIndex, data: tuple, values: Values):
     """Assemble the lower-triangle CSC data of ``H = sum J^T W J``, ``g = sum J^T W r``, the cost
-    and the linearised error at zero (jitted; see `Graph.linearize`)."""
+    and the linearised error at zero (jitted; see `Graph.linearize`; its traced computation
+    kept in `jaxslam.exported`'s store when the compilation cache is on)."""
     H = jnp.zeros((index.nnz,), dtype=jnp.float64)
     grad = jnp.zeros((index.n + 1,), dtype=jnp.float64)
     cost = jnp.zeros((), dtype=jnp.float64)
@@ -541,6 +550,7 @@ def graph_linearize(index: GraphIndex, data: tuple, values: Values):
     return H, grad[: index.n], cost, err0
 
 
+@functools.partial(exported.Persistent, name="graph_retract", static_nonarrays=True)
 @eqx.filter_jit
 def graph_retract(index: GraphIndex, values: Values, delta: Float[Array, " n"]) -> Values:
     """Apply the tangent step to every variable type with ``vmap`` (fixed rows read a zero)."""

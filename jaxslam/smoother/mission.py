@@ -60,7 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslam import geodesy, runtime
+from jaxslam import exported, geodesy, runtime
 from jaxslam.config import Config
 from jaxslam.filters.eskf import FilterState
 from jaxslam.lie import se3, slerp, so3
@@ -126,14 +126,16 @@ MARGINAL_PRIOR = FactorKind("marginal_prior", (POSE3, VEL, BIAS), 15, _marginal_
 with its square-root information as the noise; ``d0 = 0`` is `NAV_PRIOR`."""
 
 
+@exported.persistent("mission_preintegration", compiler_options=runtime.LEGACY_FUSION_EMITTERS)
 @jax.jit(compiler_options=runtime.LEGACY_FUSION_EMITTERS)  # see jaxslam.runtime
 def _integrate(pparams, bias_hat, acc, gyro, dt, mask):
     return integrate_intervals(TangentPreintegration.integrate, pparams, bias_hat, acc, gyro, dt, mask)
 
 
-_gm_var = jax.jit(jax.vmap(discrete_gauss_markov_var, in_axes=(None, None, 0)))
+_gm_var = exported.Persistent(jax.jit(jax.vmap(discrete_gauss_markov_var, in_axes=(None, None, 0))), "bias_gm_var")
 
 
+@exported.persistent("imu_factor_noise")
 @jax.jit
 def _imu_noise(pims) -> noise.Gaussian:
     return jax.vmap(imu_factors.imu_factor_noise)(pims)
@@ -245,6 +247,7 @@ def keyframe_bucket(n: int) -> int:
     return bucket(n)
 
 
+@exported.persistent("keyframe_slerp")
 @jax.jit
 def _slerp_rotations(q0, q1, w):
     return jax.vmap(lambda a, b, t: so3.from_quat(slerp(a, b, t)))(q0, q1, w)
@@ -512,7 +515,7 @@ def _window_graph(
     bias_f = Factors.create(
         imu_factors.BIAS_BETWEEN_FACTOR,
         np.stack([kk, kk + 1], 1),
-        jnp.zeros((Kb, 6)),
+        jnp.asarray(np.zeros((Kb, 6))),
         noise.Gaussian(jnp.asarray(np.einsum("ki,ij->kij", inv_sd, np.eye(6)))),
     )
     lo, hi = np.searchsorted(prob.gnss_key, [k0, k1])
@@ -547,7 +550,7 @@ def _window_graph(
         factors.append(Factors.create(
             MARGINAL_PRIOR,
             np.stack([kb, kb, kb], 1),
-            {"T": jnp.asarray(T), "v": jnp.asarray(v), "b": jnp.asarray(b), "d0": jnp.zeros((Wb, 15))},
+            {"T": jnp.asarray(T), "v": jnp.asarray(v), "b": jnp.asarray(b), "d0": jnp.asarray(np.zeros((Wb, 15)))},
             noise.Gaussian(jnp.asarray(np.einsum("k,ij->kij", (kb >= W).astype(float), np.eye(15)))),
         ))
     graph = Graph(factors, {POSE3: Wb, VEL: Wb, BIAS: Wb})
@@ -559,6 +562,7 @@ def _from_rt(R, p):
     return jax.vmap(se3.from_rt)(R, p)
 
 
+@exported.persistent("keyframe_solution_arrays")
 @jax.jit
 def _solution_arrays(T, origin):
     R = T[:, :3, :3]

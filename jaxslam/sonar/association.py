@@ -37,7 +37,6 @@ import cv2
 import numpy as np
 import scipy.linalg
 import scipy.optimize
-import scipy.stats
 
 from jaxslam.sonar.landmarks import Landmarks, LocalMap
 
@@ -65,8 +64,10 @@ __all__ = [
 
 def chi2_threshold(dof: int, prob: float = 0.95) -> float:
     """``chi2_{dof, prob}``: the gate that keeps a true ``dof``-dimensional innovation with
-    probability ``prob`` (``scipy.stats.chi2.ppf``)."""
-    return float(scipy.stats.chi2.ppf(prob, dof))
+    probability ``prob`` (``scipy.stats.chi2.ppf``, computed as `jaxslam.filters.gaussian.chi2_threshold`)."""
+    from jaxslam.filters import gaussian
+
+    return gaussian.chi2_threshold(dof, prob)
 
 
 # ----------------------------------------------------------------------------- problem
