@@ -175,12 +175,13 @@ def _token(obj, depth: int = 0):
         if name is None:
             raise Unkeyable(f"class {obj!r} is not module-level")
         return ("type", name)
+    if isinstance(obj, types.CodeType):  # bytecode, constants (nested code too) and names
+        return ("code", obj.co_qualname, obj.co_firstlineno, hashlib.sha256(obj.co_code).hexdigest()[:16],
+                tuple(_token(c, d) for c in obj.co_consts), obj.co_names)
     if isinstance(obj, types.FunctionType):
-        code = obj.__code__
         cells = tuple(_token(c.cell_contents, d) for c in (obj.__closure__ or ()))
-        return ("function", obj.__module__, obj.__qualname__, code.co_firstlineno,
-                hashlib.sha256(code.co_code).hexdigest()[:16], _token(obj.__defaults__, d),
-                _token(obj.__kwdefaults__, d), cells)
+        return ("function", obj.__module__, obj.__qualname__, _token(obj.__code__, d),
+                _token(obj.__defaults__, d), _token(obj.__kwdefaults__, d), cells)
     name = _module_level(obj)
     if name is not None:  # module-level callables and singletons (jnp functions, builtins)
         return ("named", name)
