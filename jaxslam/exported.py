@@ -149,6 +149,10 @@ def _token(obj, depth: int = 0):
     d = depth + 1
     if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
         return (type(obj).__name__, repr(obj))
+    if obj is Ellipsis or obj is NotImplemented:  # constants of code (``x[..., 0]``)
+        return ("const", repr(obj))
+    if isinstance(obj, slice):
+        return ("slice", _token(obj.start, d), _token(obj.stop, d), _token(obj.step, d))
     if isinstance(obj, (tuple, list)):
         return (type(obj).__name__, tuple(_token(x, d) for x in obj))
     if isinstance(obj, dict):

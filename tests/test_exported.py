@@ -108,7 +108,7 @@ def test_keys_separate_shapes_dtypes_statics_and_closures(store):
         fn(Model(jnp.ones(3), _affine(2.0), "a"), x, 1.5),  # a static Python scalar
     ]
     # two lambdas on one line differ only by their constants
-    f2, f3 = (lambda v: 2.0 * v), (lambda v: 3.0 * v)  # noqa: E731
+    f2, f3 = (lambda v: 2.0 * v[..., :]), (lambda v: 3.0 * v[..., :])  # noqa: E731
     outs += [fn(Model(jnp.ones(3), f2, "a"), x, 0.0), fn(Model(jnp.ones(3), f3, "a"), x, 0.0)]
     np.testing.assert_allclose(outs[5]["y"], 2.0)
     np.testing.assert_allclose(outs[6]["y"], 3.0)
