@@ -10,7 +10,8 @@ Here the traced computation is exported once (``jax.export.export``), serialized
 later processes deserialize it and call it (``Exported.call``): no Python tracing, no lowering
 of the function body, and the executable still comes from the compilation cache.
 
-What. :class:`Persistent` wraps a ``jax.jit`` or ``equinox.filter_jit`` function. While a store
+What. :class:`Persistent` wraps a ``jax.jit`` or ``equinox.filter_jit`` function (:func:`jit`,
+:func:`persistent` build both at once). While a store
 folder is set (:func:`enable`; :func:`jaxslam.batch.enable_compilation_cache` sets
 ``<cache>/exported``) a call from outside any trace looks up its *signature* - the argument
 pytree's structure, its static parts and the shapes and dtypes of its arrays - first in this
@@ -48,7 +49,6 @@ import logging
 import os
 import pickle
 import sys
-import tempfile
 import types
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -56,7 +56,7 @@ from typing import Any, Callable, Optional
 import jax
 import numpy as np
 
-__all__ = ["Persistent", "persistent", "enable", "disable", "store_dir", "stats", "ENV_VAR"]
+__all__ = ["Persistent", "jit", "persistent", "enable", "disable", "store_dir", "stats", "ENV_VAR"]
 
 ENV_VAR = "JAXSLAM_EXPORTED"
 FORMAT = 1
@@ -201,12 +201,12 @@ def _token(obj, depth: int = 0):
     raise Unkeyable(f"no stable token for {type(obj).__qualname__} {r[:80]}")
 
 
-def _tree_token(td, depth: int = 0):
+def _tree_token(td):
     nd = td.node_data()
     if nd is None:
         return "*"
     typ, aux = nd
-    return (_token(typ), _token(aux), tuple(_tree_token(c, depth + 1) for c in td.children()))
+    return (_token(typ), _token(aux), tuple(_tree_token(c) for c in td.children()))
 
 
 # ----------------------------------------------------------------------------- the wrapper
@@ -331,10 +331,23 @@ class Persistent:
         return exp, box[0]
 
 
-def persistent(name: str, *, compiler_options: Optional[dict] = None, static_nonarrays: bool = False):
-    """Decorator form of :class:`Persistent`, applied on top of the jit decorator."""
-    return lambda jitted: Persistent(jitted, name, compiler_options=compiler_options,
-                                     static_nonarrays=static_nonarrays)
+def jit(fun: Callable, name: str, *, compiler_options: Optional[dict] = None) -> Persistent:
+    """``jax.jit(fun, compiler_options=...)`` kept in the store as ``name``: the compile options
+    given once, for the plain and the exported path alike."""
+    return Persistent(jax.jit(fun, compiler_options=compiler_options), name,
+                      compiler_options=compiler_options)
+
+
+def persistent(name: str, *, compiler_options: Optional[dict] = None, filter: bool = False):
+    """Decorator form of :func:`jit` for a plain function; ``filter=True``: ``equinox.filter_jit``
+    instead (non-array leaves static)."""
+    if filter:
+        if compiler_options:
+            raise ValueError("equinox.filter_jit takes no compile options")
+        import equinox as eqx
+
+        return lambda fun: Persistent(eqx.filter_jit(fun), name, static_nonarrays=True)
+    return lambda fun: jit(fun, name, compiler_options=compiler_options)
 
 
 # ----------------------------------------------------------------------------- files
@@ -399,17 +412,11 @@ def _loads(blob: bytes):
 
 
 def _write(path: Path, blob: bytes) -> None:
-    """Atomically (temporary file in the folder, then rename); a failure only costs the reuse."""
+    """Atomically (`jaxslam.io.atomic`); a failure only costs the reuse."""
+    from jaxslam.io.atomic import atomic_write_bytes
+
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(blob)
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
+        atomic_write_bytes(path, blob)
     except Exception as exc:  # noqa: BLE001
         log.warning("exported computation %s not stored (%s: %s)", path, type(exc).__name__, exc)

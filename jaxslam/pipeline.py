@@ -79,9 +79,9 @@ def _antenna_roles(log: MissionLog, cfg: Config) -> tuple[str, ...]:
 
 
 # row-wise products, kept in `jaxslam.exported`'s store with the compilation cache
-_lla_to_ned = exported.Persistent(jax.jit(jax.vmap(geodesy.lla_to_ned, in_axes=(0, None))), "rows_lla_to_ned")
-_ned_to_lla = exported.Persistent(jax.jit(jax.vmap(geodesy.ned_to_lla, in_axes=(0, None))), "rows_ned_to_lla")
-_to_quat = exported.Persistent(jax.jit(jax.vmap(so3.to_quat)), "rows_to_quat")
+_lla_to_ned = exported.jit(jax.vmap(geodesy.lla_to_ned, in_axes=(0, None)), "rows_lla_to_ned")
+_ned_to_lla = exported.jit(jax.vmap(geodesy.ned_to_lla, in_axes=(0, None)), "rows_ned_to_lla")
+_to_quat = exported.jit(jax.vmap(so3.to_quat), "rows_to_quat")
 _from_quat = jax.jit(jax.vmap(so3.from_quat))
 
 
@@ -371,7 +371,7 @@ def _run_chunk(core, params, fs0, arrays):
 
 # row i of every leaf: one executable for the carried state (eager indexing compiled two ops per
 # leaf shape in every new process)
-_tree_row = exported.Persistent(jax.jit(lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)), "tree_row")
+_tree_row = exported.jit(lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree), "tree_row")
 
 
 def _epochs_chunk(core, params, fs0, layout):
@@ -384,12 +384,10 @@ def _epochs_chunk(core, params, fs0, layout):
 
 # kept traced in `jaxslam.exported`'s store when the compilation cache is on (a batch worker's
 # first mission then skips tracing and lowering the engine: ~2 s)
-_run_epochs_chunk = exported.Persistent(jax.jit(_epochs_chunk), "filter_epochs")
+_run_epochs_chunk = exported.jit(_epochs_chunk, "filter_epochs")
 # the UKF-M's sigma-point products without XLA:CPU's YNNPACK fusions (`runtime.NO_YNN_FUSIONS`):
 # interleaved in one process, 300 s mission, run_filter 0.415 -> 0.337 s (ESKF: 0.171 / 0.175)
-_run_epochs_chunk_ukfm = exported.Persistent(
-    jax.jit(_epochs_chunk, compiler_options=runtime.NO_YNN_FUSIONS), "filter_epochs_ukfm",
-    compiler_options=runtime.NO_YNN_FUSIONS)
+_run_epochs_chunk_ukfm = exported.jit(_epochs_chunk, "filter_epochs_ukfm", compiler_options=runtime.NO_YNN_FUSIONS)
 
 
 def uses_epoch_engine(cfg: Config, core: nav.FilterCore) -> bool:

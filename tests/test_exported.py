@@ -167,7 +167,7 @@ def test_a_damaged_entry_is_traced_again_and_replaced(store):
     assert TRACES == ["plain"]
     after = exported.stats()
     assert after["unreadable"] == before["unreadable"] + 1 and after["exported"] == before["exported"] + 1
-    assert exported._read(path) is not None and not list(store.glob("*.tmp"))  # whole again
+    assert exported._read(path) is not None and sorted(store.iterdir()) == [path]  # whole again, no temporaries
     TRACES.clear()
     np.testing.assert_array_equal(exported.Persistent(_plain, "test_damaged")(a, 1.0, 1.0), out)
     assert TRACES == []

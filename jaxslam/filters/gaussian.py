@@ -137,7 +137,7 @@ def chi2_threshold(dof: int, prob: float = 0.99) -> float:
 
     JAX has no chi-square quantile; thresholds are set-up constants, so this runs once on the host
     (e.g. ``chi2_threshold(3, 0.999) = 16.27``). Computed as ``scipy.stats.chi2.ppf`` computes it,
-    ``2 * gammaincinv(dof / 2, prob)`` (bit-identical, ``tests/test_gaussian.py``), from
+    ``2 * gammaincinv(dof / 2, prob)`` (bit-identical, ``tests/test_ukfm_generic.py``), from
     ``scipy.special``: importing ``scipy.stats`` costs every worker process ~0.7 s more."""
     from scipy.special import gammaincinv  # local import: SciPy is only needed for set-up
 

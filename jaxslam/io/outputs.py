@@ -121,8 +121,7 @@ def _euler_fns():
 
     from jaxslam import exported
 
-    return (exported.Persistent(jax.jit(jax.vmap(rpy)), "rows_euler"),
-            exported.Persistent(jax.jit(jax.vmap(sigma)), "rows_euler_sigma"))
+    return exported.jit(jax.vmap(rpy), "rows_euler"), exported.jit(jax.vmap(sigma), "rows_euler_sigma")
 
 
 _EULER_FNS = None

@@ -529,8 +529,7 @@ def graph_cost(index: GraphIndex, data: tuple, values: Values) -> Float[Array, "
     return total
 
 
-@functools.partial(exported.Persistent, name="graph_linearize", static_nonarrays=True)
-@eqx.filter_jit
+@exported.persistent("graph_linearize", filter=True)
 def graph_linearize(index: GraphIndex, data: tuple, values: Values):
     """Assemble the lower-triangle CSC data of ``H = sum J^T W J``, ``g = sum J^T W r``, the cost
     and the linearised error at zero (jitted; see `Graph.linearize`; its traced computation
@@ -550,8 +549,7 @@ def graph_linearize(index: GraphIndex, data: tuple, values: Values):
     return H, grad[: index.n], cost, err0
 
 
-@functools.partial(exported.Persistent, name="graph_retract", static_nonarrays=True)
-@eqx.filter_jit
+@exported.persistent("graph_retract", filter=True)
 def graph_retract(index: GraphIndex, values: Values, delta: Float[Array, " n"]) -> Values:
     """Apply the tangent step to every variable type with ``vmap`` (fixed rows read a zero)."""
     ext = jnp.concatenate([delta, jnp.zeros((1,), dtype=delta.dtype)])

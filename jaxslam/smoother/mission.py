@@ -126,17 +126,15 @@ MARGINAL_PRIOR = FactorKind("marginal_prior", (POSE3, VEL, BIAS), 15, _marginal_
 with its square-root information as the noise; ``d0 = 0`` is `NAV_PRIOR`."""
 
 
-@exported.persistent("mission_preintegration", compiler_options=runtime.LEGACY_FUSION_EMITTERS)
-@jax.jit(compiler_options=runtime.LEGACY_FUSION_EMITTERS)  # see jaxslam.runtime
+@exported.persistent("mission_preintegration", compiler_options=runtime.LEGACY_FUSION_EMITTERS)  # see jaxslam.runtime
 def _integrate(pparams, bias_hat, acc, gyro, dt, mask):
     return integrate_intervals(TangentPreintegration.integrate, pparams, bias_hat, acc, gyro, dt, mask)
 
 
-_gm_var = exported.Persistent(jax.jit(jax.vmap(discrete_gauss_markov_var, in_axes=(None, None, 0))), "bias_gm_var")
+_gm_var = exported.jit(jax.vmap(discrete_gauss_markov_var, in_axes=(None, None, 0)), "bias_gm_var")
 
 
 @exported.persistent("imu_factor_noise")
-@jax.jit
 def _imu_noise(pims) -> noise.Gaussian:
     return jax.vmap(imu_factors.imu_factor_noise)(pims)
 
@@ -248,7 +246,6 @@ def keyframe_bucket(n: int) -> int:
 
 
 @exported.persistent("keyframe_slerp")
-@jax.jit
 def _slerp_rotations(q0, q1, w):
     return jax.vmap(lambda a, b, t: so3.from_quat(slerp(a, b, t)))(q0, q1, w)
 
@@ -563,7 +560,6 @@ def _from_rt(R, p):
 
 
 @exported.persistent("keyframe_solution_arrays")
-@jax.jit
 def _solution_arrays(T, origin):
     R = T[:, :3, :3]
     q = jax.vmap(so3.to_quat)(R)
