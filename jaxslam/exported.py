@@ -31,8 +31,17 @@ function: a key must never match a different computation. Module-level globals a
 reads while tracing are covered by the source hash, not by their run-time value: do not
 monkeypatch them in a process that uses the store.
 
-Writes are atomic (temporary file, then rename); an unreadable entry is traced again and
-rewritten. ``JAXSLAM_EXPORTED=off`` turns the store off.
+Executables. Beside each exported computation the store keeps its compiled executable for this
+host (``<name>-<key>-<host>.jaxexe``, ``jax.experimental.serialize_executable``), keyed also on
+the CPU (model and instruction-set flags: XLA compiles for the host's features), the XLA flags
+and the backend's version. A process that finds it deserializes and loads it: no lowering of
+the exported module, no hashing of it for the compilation cache, no cache lookup (measured on
+a worker's first 5-min mission: ~1.6 s of lowering and ~1.8 s of cache retrieval for ~100
+executables, 2026-12-25). It is the executable the compilation cache would have returned
+(compiled from the same module with the same options), so the results are the same.
+
+Writes are atomic (temporary file, then rename); an unreadable entry is traced (or compiled)
+again and rewritten. ``JAXSLAM_EXPORTED=off`` turns the store off.
 """
 
 from __future__ import annotations
@@ -61,12 +70,14 @@ __all__ = ["Persistent", "jit", "persistent", "enable", "disable", "store_dir", 
 ENV_VAR = "JAXSLAM_EXPORTED"
 FORMAT = 1
 SUFFIX = ".jaxexp"
+EXE_SUFFIX = ".jaxexe"
 
 log = logging.getLogger("jaxslam.exported")
 
 _state: dict = {"dir": None}
 _NAMES: dict[str, Callable] = {}
-_stats = {"exported": 0, "loaded": 0, "fallback": 0, "unreadable": 0}
+_stats = {"exported": 0, "loaded": 0, "fallback": 0, "unreadable": 0, "compiled": 0, "executables": 0}
+_WRAPPERS: list = []  # every Persistent, for `forget_executables`
 
 
 def enable(path: os.PathLike | str | None) -> None:
@@ -99,9 +110,17 @@ def enabled(path: os.PathLike | str | None):
 
 def stats() -> dict:
     """Counts of this process: signatures ``exported`` (traced and stored), ``loaded`` (from
-    disk), ``fallback`` (calls sent to the wrapped function: no stable key) and ``unreadable``
-    entries replaced."""
+    disk), ``fallback`` (calls sent to the wrapped function: no stable key), ``unreadable``
+    entries replaced, executables ``compiled`` (and stored) and ``executables`` loaded."""
     return dict(_stats)
+
+
+def forget_executables() -> None:
+    """Drop the executables the wrappers hold in this process (with `jax.clear_caches`, so that
+    `jaxslam.batch.jit_memory.release_compiled` frees their memory mappings); later calls load
+    them from the store again."""
+    for w in _WRAPPERS:
+        w._mem.clear()
 
 
 class Unkeyable(Exception):
@@ -109,6 +128,32 @@ class Unkeyable(Exception):
 
 
 # ----------------------------------------------------------------------------- stable tokens
+
+
+@functools.lru_cache(maxsize=1)
+def _host_digest() -> str:
+    """What a compiled executable depends on beyond its module and options: the CPU (model and
+    instruction-set flags, read from ``/proc/cpuinfo`` where there is one), the machine type,
+    ``XLA_FLAGS`` and the CPU backend's platform version."""
+    import platform
+
+    h = hashlib.sha256(f"format {FORMAT}".encode())
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith(("model name", "flags", "Features", "CPU implementer", "CPU part")):
+                    cpu += line
+                if line.strip() == "":  # the first processor's block is enough
+                    break
+    except OSError:
+        cpu = platform.processor()
+    client = jax.devices()[0].client
+    for part in (platform.machine(), cpu, os.environ.get("XLA_FLAGS", ""), client.platform,
+                 client.platform_version):
+        h.update(repr(part).encode())
+        h.update(b"\0")
+    return h.hexdigest()[:16]
 
 
 @functools.lru_cache(maxsize=1)
@@ -244,6 +289,7 @@ class Persistent:
         if known is not self._fun:
             raise ValueError(f"jaxslam.exported: the store name {name!r} is taken by {known!r}")
         functools.update_wrapper(self, self._fun)
+        _WRAPPERS.append(self)
 
     def __getattr__(self, item):
         return getattr(self.jitted, item)
@@ -311,8 +357,48 @@ class Persistent:
             _write(path, blob)
             _stats["exported"] += 1
         exp, out_tree = rec
-        opts = self.compiler_options or None
-        return _Entry(jax.jit(exp.call, compiler_options=opts), out_tree)
+        return _Entry(self._executable(folder, key, exp, dyn), out_tree)
+
+    def _executable(self, folder: Path, key: str, exp, dyn) -> Callable:
+        """``exp.call`` compiled for ``dyn``: loaded from the store (``.jaxexe``), else compiled
+        (from JAX's compilation cache when it is there) and stored; the plain ``jax.jit`` of
+        ``exp.call`` when the executable cannot be serialized here."""
+        call = jax.jit(exp.call, compiler_options=self.compiler_options or None)
+        try:
+            path = folder / f"{self.name}-{key}-{_host_digest()}{EXE_SUFFIX}"
+        except Exception as exc:  # noqa: BLE001 - no CPU backend description: lower every time
+            log.debug("%s: executable not stored (%s: %s)", self.name, type(exc).__name__, exc)
+            return call
+        try:
+            blob = path.read_bytes()
+        except FileNotFoundError:
+            blob = None
+        except OSError as exc:
+            log.warning("executable %s unreadable (%s): compiling again", path, exc)
+            _stats["unreadable"] += 1
+            blob = None
+        if blob is not None:
+            try:
+                compiled = _load_executable(blob)
+                _stats["executables"] += 1
+                return compiled
+            except Exception as exc:  # noqa: BLE001 - a damaged entry is replaced, never fatal
+                log.warning("executable %s unreadable (%s: %s): compiling again", path,
+                            type(exc).__name__, exc)
+                _stats["unreadable"] += 1
+        try:
+            from jax.experimental.serialize_executable import serialize
+
+            with _fresh_compile():
+                payload, in_tree, out_tree = serialize(call.lower(*dyn).compile())
+            blob = _dumps({"format": FORMAT, "executable": payload, "in_tree": in_tree, "out_tree": out_tree})
+            compiled = _load_executable(blob)  # what the other processes will run
+        except Exception as exc:  # noqa: BLE001 - not serializable: lowered in every process
+            log.debug("%s: executable not stored (%s: %s)", self.name, type(exc).__name__, exc)
+            return call
+        _write(path, blob)
+        _stats["compiled"] += 1
+        return compiled
 
     def _export(self, treedef, mask, statics, dyn):
         box = []
@@ -409,6 +495,34 @@ def _loads(blob: bytes):
     if rec.get("format") != FORMAT:
         raise ValueError(f"format {rec.get('format')!r}")
     return jax.export.deserialize(bytearray(rec["exported"])), rec["out_tree"]
+
+
+@contextlib.contextmanager
+def _fresh_compile():
+    """Compile without JAX's persistent compilation cache for the block: an executable the
+    cache returned cannot be serialized again (jaxlib 0.10.2, XLA:CPU: the copy loads, then
+    fails when run with ``NOT_FOUND: Function ... not found``; `tests/test_exported.py`). Uses
+    JAX's private switch; without it no executable is stored (`_executable` falls back)."""
+    from jax._src import compilation_cache as cc
+
+    with cc._cache_initialized_mutex:
+        saved = (cc._cache_checked, cc._cache_used)
+        cc._cache_checked, cc._cache_used = True, False
+    try:
+        yield
+    finally:
+        with cc._cache_initialized_mutex:
+            cc._cache_checked, cc._cache_used = saved
+
+
+def _load_executable(blob: bytes):
+    """A `jax.stages.Compiled` from a stored executable record."""
+    from jax.experimental.serialize_executable import deserialize_and_load
+
+    rec = _Unpickler(io.BytesIO(blob)).load()
+    if rec.get("format") != FORMAT:
+        raise ValueError(f"format {rec.get('format')!r}")
+    return deserialize_and_load(rec["executable"], rec["in_tree"], rec["out_tree"])
 
 
 def _write(path: Path, blob: bytes) -> None:

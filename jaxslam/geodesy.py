@@ -21,6 +21,7 @@ Inertial and Multisensor Integrated Navigation* (2nd ed.) ch. 2 for the frames.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -235,6 +236,11 @@ def normal_gravity(lat_deg: Float[Array, ""], h_m: Float[Array, ""]) -> Float[Ar
         + 3.0 * h**2 / WGS84_A**2
     )
     return g0 * corr
+
+
+# for host-side calls: run eagerly, each operation of `normal_gravity` is compiled separately in
+# every process (one executable here)
+normal_gravity_jit = jax.jit(normal_gravity)
 
 
 def earth_rate_ned(lat_deg: Float[Array, ""]) -> Float[Array, "3"]:

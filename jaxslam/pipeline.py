@@ -31,7 +31,7 @@ from jaxslam.lie import euler, so3
 from jaxslam.measurements import MissionLog
 from jaxslam.models import alignment as _alignment
 from jaxslam.models import ins
-from jaxslam.shapes import rowwise
+from jaxslam.shapes import device_array, rowwise
 from jaxslam.solution import NavSolution, SensorDiagnostics
 
 __all__ = [
@@ -70,6 +70,11 @@ class Prepared:
     yaw_stream: bool = False  # the timeline's last stream is AHRS yaw (imu.orientation_yaw_*)
 
 
+
+# host-side calls of traceable helpers, jitted: run eagerly, each of their operations would be
+# compiled separately in every process (one executable here)
+_euler_to_matrix = jax.jit(euler.euler_to_matrix)
+
 def _antenna_roles(log: MissionLog, cfg: Config) -> tuple[str, ...]:
     roles = ["gnss_primary"]
     sec = log.gnss.get("secondary")
@@ -87,7 +92,7 @@ _from_quat = jax.jit(jax.vmap(so3.from_quat))
 
 def _fixes_ned(log: MissionLog, origin: np.ndarray, role: str):
     fx = log.gnss[role.split("_", 1)[1]]
-    y = rowwise(_lla_to_ned, fx.lla, shared=(jnp.asarray(origin),)) if fx.n else np.zeros((0, 3))
+    y = rowwise(_lla_to_ned, fx.lla, shared=(device_array(origin),)) if fx.n else np.zeros((0, 3))
     return fx.stamp_ns, y, fx.cov_ned
 
 
@@ -96,7 +101,7 @@ def mounted_imu(log: MissionLog, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     rpy = np.deg2rad(np.asarray(cfg.imu.mounting_rpy_deg, dtype=float))
     if not np.any(rpy):
         return log.imu.gyro_frd, log.imu.accel_frd
-    R = np.asarray(euler.euler_to_matrix(jnp.asarray(rpy)))
+    R = np.asarray(_euler_to_matrix(device_array(rpy)))
     return log.imu.gyro_frd @ R.T, log.imu.accel_frd @ R.T
 
 
@@ -119,7 +124,7 @@ def ahrs_yaw(log: MissionLog, cfg: Config, rate_hz: float, first: int = 0,
     R = np.asarray(_from_quat(jnp.asarray(np.asarray(q, np.float64)[idx])))
     rpy = np.deg2rad(np.asarray(cfg.imu.mounting_rpy_deg, dtype=float))
     if np.any(rpy):  # R_ned_body = R_ned_imu R_imu_body, R_imu_body = R_body_imu^T
-        R = R @ np.asarray(euler.euler_to_matrix(jnp.asarray(rpy))).T
+        R = R @ np.asarray(_euler_to_matrix(device_array(rpy))).T
     yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0]) - np.deg2rad(cfg.imu.orientation_yaw_offset_deg)
     yaw = np.arctan2(np.sin(yaw), np.cos(yaw))
     y = np.zeros((idx.size, 3))
@@ -185,7 +190,7 @@ def align_log(log: MissionLog, cfg: Config, yaw_required: bool = True) -> Aligne
     ants = [cfg.gnss.primary, cfg.gnss.secondary][: len(roles)]
     levers = np.array([a.lever_arm_frd for a in ants], dtype=float)
     sig_h = np.array([a.sigma_horizontal for a in ants], dtype=float)
-    g = float(geodesy.normal_gravity(origin[0], origin[2]))
+    g = float(geodesy.normal_gravity_jit(origin[0], origin[2]))
     ini = cfg.initial
     gyro, accel = mounted_imu(log, cfg)
     al = _alignment.align(
@@ -249,20 +254,20 @@ def nav_params(cfg: Config, prep: Prepared) -> nav.NavFilterParams:
     imu = cfg.imu
     origin = prep.origin_lla
     noise = ins.ImuNoise(
-        accel_nd=jnp.asarray(imu.accelerometer_noise_density),
-        gyro_nd=jnp.asarray(imu.gyroscope_noise_density),
-        accel_rw=jnp.asarray(imu.accelerometer_random_walk),
-        gyro_rw=jnp.asarray(imu.gyroscope_random_walk),
-        inv_tau_a=jnp.asarray(_inv_tau(imu.accelerometer_bias_tau_s)),
-        inv_tau_g=jnp.asarray(_inv_tau(imu.gyroscope_bias_tau_s)),
+        accel_nd=device_array(imu.accelerometer_noise_density),
+        gyro_nd=device_array(imu.gyroscope_noise_density),
+        accel_rw=device_array(imu.accelerometer_random_walk),
+        gyro_rw=device_array(imu.gyroscope_random_walk),
+        inv_tau_a=device_array(_inv_tau(imu.accelerometer_bias_tau_s)),
+        inv_tau_g=device_array(_inv_tau(imu.gyroscope_bias_tau_s)),
     )
-    g = geodesy.normal_gravity(origin[0], origin[2])
-    w_ie = geodesy.earth_rate_ned(origin[0]) if cfg.filter.earth_rotation else jnp.zeros(3)
-    insp = ins.InsParams(noise=noise, gravity_ned=jnp.array([0.0, 0.0, 1.0]) * g, earth_rate_ned=w_ie)
+    g = float(geodesy.normal_gravity_jit(origin[0], origin[2]))
+    w_ie = geodesy.earth_rate_ned(origin[0]) if cfg.filter.earth_rotation else device_array(np.zeros(3))
+    insp = ins.InsParams(noise=noise, gravity_ned=device_array(np.array([0.0, 0.0, g])), earth_rate_ned=w_ie)
     ants = [cfg.gnss.primary, cfg.gnss.secondary][: len(prep.roles)]
-    levers = jnp.array([a.lever_arm_frd for a in ants])
-    sh = jnp.array([a.sigma_horizontal for a in ants])
-    sv = jnp.array([a.sigma_vertical for a in ants])
+    levers = device_array(np.array([a.lever_arm_frd for a in ants], dtype=np.float64))
+    sh = device_array(np.array([a.sigma_horizontal for a in ants], dtype=np.float64))
+    sv = device_array(np.array([a.sigma_vertical for a in ants], dtype=np.float64))
     if cfg.gnss.sigma_heading_deg is not None:
         s_psi = np.deg2rad(cfg.gnss.sigma_heading_deg)
     elif len(ants) > 1 and cfg.gnss.mode == "position_heading":
@@ -279,18 +284,18 @@ def nav_params(cfg: Config, prep: Prepared) -> nav.NavFilterParams:
         lever_arm_frd=levers,
         sigma_h=sh,
         sigma_v=sv,
-        time_offset_s=jnp.asarray(cfg.gnss.time_offset_s),
-        sigma_heading=jnp.asarray(s_psi),
+        time_offset_s=device_array(cfg.gnss.time_offset_s),
+        sigma_heading=device_array(s_psi),
     )
     return nav.NavFilterParams(
         ins=insp,
         gnss=gp,
-        gate_pos=jnp.asarray(gate3),
-        gate_heading=jnp.asarray(gate1),
+        gate_pos=device_array(gate3),
+        gate_heading=device_array(gate1),
         mode=cfg.gnss.mode,
         use_message_covariance=cfg.gnss.use_message_covariance,
         yaw_aiding=prep.yaw_stream,
-        sigma_yaw_aid=jnp.asarray(np.deg2rad(cfg.imu.orientation_yaw_sigma_deg or 1.0)),
+        sigma_yaw_aid=device_array(np.deg2rad(cfg.imu.orientation_yaw_sigma_deg or 1.0)),
     )
 
 
@@ -303,12 +308,14 @@ def initial_filter_state(
 ) -> FilterState:
     """Initial nominal state from the alignment, biases as given (tunable), diagonal P0."""
     al = prep.alignment
-    s = jnp.asarray(al.sigmas) if sigmas is None else sigmas
+    s = device_array(al.sigmas) if sigmas is None else sigmas
     pending = PendingCov.zeros() if deferred else None
     x0 = ins.NavState(
-        R=jnp.asarray(al.R), v=jnp.asarray(al.v), p=jnp.asarray(al.p), ba=accel_bias, bg=gyro_bias
+        R=device_array(al.R), v=device_array(al.v), p=device_array(al.p), ba=accel_bias, bg=gyro_bias
     )
-    return FilterState(x=x0, P=jnp.diag(s**2), pending=pending)
+    # host sigmas: P on the host (an eager jnp.diag compiles in every process)
+    P = device_array(np.diag(np.asarray(al.sigmas) ** 2)) if sigmas is None else jnp.diag(s**2)
+    return FilterState(x=x0, P=P, pending=pending)
 
 
 def make_core(filter_type: str, cfg: Config) -> nav.FilterCore:
@@ -470,8 +477,8 @@ def run_filter(
     core = make_core(ftype, cfg)
     fs0 = core.init(initial_filter_state(
         prep,
-        jnp.asarray(cfg.imu.initial_accel_bias),
-        jnp.asarray(cfg.imu.initial_gyro_bias),
+        device_array(np.asarray(cfg.imu.initial_accel_bias, dtype=np.float64)),
+        device_array(np.asarray(cfg.imu.initial_gyro_bias, dtype=np.float64)),
         deferred=core.flush is not nav._identity,
     ))  # core.init: the same pending structure in every chunk (one compilation)
     bar = None
@@ -576,7 +583,7 @@ def _solution(log, cfg, prep, params, fs0, x_blocks, P_blocks, streams, ftype, s
     stamps = np.concatenate([[tl.t0_ns], tl.block_stamp_ns]).astype(np.int64)
     R = allst.x.R
     q = rowwise(_to_quat, R)
-    lla = rowwise(_ned_to_lla, allst.x.p, shared=(jnp.asarray(prep.origin_lla),))
+    lla = rowwise(_ned_to_lla, allst.x.p, shared=(device_array(prep.origin_lla),))
     # diagnostics per stream
     names = list(prep.roles)
     dofs = [3] * len(names)

@@ -45,3 +45,18 @@ def rowwise(f: Callable, *rows, shared=()):
     padded = [pad_rows(r, nb, np.asarray(r)[0]) for r in rows]
     out = f(*padded, *shared)
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], out)
+
+
+def device_array(x) -> jax.Array:
+    """``jnp.asarray(x)`` for a host value (numpy array or scalar, nested lists), by a transfer.
+
+    In jax 0.10 ``jnp.asarray`` / ``jnp.array`` of a numpy array or a scalar outside any trace
+    runs an identity computation (``lax.stage``) that is compiled once per shape and dtype in
+    every process: ~20 ms each, ~40 of them in a worker's first mission, and again for every
+    new mission length. ``jax.device_put`` gives the same array (dtype, weak type of a Python
+    scalar, uncommitted) without compiling. JAX arrays and tracers are returned as they are."""
+    if isinstance(x, jax.Array):  # tracers included
+        return x
+    if isinstance(x, (bool, int, float, complex)):
+        return jax.device_put(x)  # weakly typed, as jnp.asarray makes it
+    return jax.device_put(np.asarray(x))

@@ -215,10 +215,56 @@ def test_a_fresh_worker_process_traces_none_of_the_big_functions(first_batch, mi
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert res["status"] == "ok"
     assert res["stats"]["loaded"] >= 3 and res["stats"]["exported"] == 0, res["stats"]
+    # their executables too (no lowering, no compilation-cache lookup): none compiled here
+    assert res["stats"]["executables"] >= 3 and res["stats"]["compiled"] == 0, res["stats"]
     big = {"_epochs_chunk", "graph_linearize", "_integrate"}
     assert not big & set(res["traced"]), sorted(big & set(res["traced"]))
     assert len(res["traced"]) > 0  # the listener sees the small functions it still traces
     _assert_same_estimates(first_batch[0] / "m0", tmp_path / "out" / "m0")
+
+
+def test_workers_forked_from_a_fresh_driver_give_identical_estimates(first_batch, missions, tmp_path):
+    """A driver that has not initialised JAX (as ``jaxslam reprocess``) forks its workers
+    instead of spawning them (`worker_start_method`): no interpreter start-up and imports per
+    worker; each forked worker's BLAS pool is cut to its share. Estimates bit-identical to the
+    first batch's (1 worker, in process)."""
+    script = textwrap.dedent(f"""
+        import dataclasses, json, logging, sys
+        logging.basicConfig(stream=sys.stderr, level=logging.WARNING)
+        logging.getLogger("jaxslam.batch").setLevel(logging.DEBUG)
+        from jaxslam.batch import run_batch
+        from jaxslam.batch.runner import worker_start_method
+        from jaxslam.config import Config
+        cfg = dataclasses.replace(Config(), filter=dataclasses.replace(Config().filter, type="eskf"))
+        method = worker_start_method()
+        r = run_batch([{str(missions["m0"][0])!r}, {str(missions["m1"][0])!r}], {str(tmp_path / "out")!r}, cfg,
+                      workers=2, cache_dir={str(missions["cache"])!r}, progress=True)
+        print(json.dumps({{"method": method, "status": [x["status"] for x in r.records]}}))
+    """)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("JAXSLAM_WORKER_START", None)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res == {"method": "fork", "status": ["ok", "ok"]}, (res, r.stderr[-2000:])
+    assert "starting 2 worker processes (fork)" in r.stderr  # the progress bar started no thread
+    for name in ("m0", "m1"):
+        _assert_same_estimates(first_batch[0] / name, tmp_path / "out" / name)
+
+
+def test_worker_start_method_spawns_from_a_process_with_jax_initialised(monkeypatch):
+    import jax
+
+    from jaxslam.batch.runner import START_ENV_VAR, worker_start_method
+
+    jax.numpy.zeros(1).block_until_ready()  # this pytest process has a backend
+    monkeypatch.delenv(START_ENV_VAR, raising=False)
+    assert worker_start_method() == "spawn"
+    monkeypatch.setenv(START_ENV_VAR, "fork")  # refused: forking initialised JAX may deadlock
+    assert worker_start_method() == "spawn"
+    monkeypatch.setenv(START_ENV_VAR, "threads")
+    with pytest.raises(ValueError, match=START_ENV_VAR):
+        worker_start_method()
 
 
 def test_two_workers_and_ray_give_identical_estimates(first_batch, missions, tmp_path, capsys):

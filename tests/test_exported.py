@@ -167,10 +167,55 @@ def test_a_damaged_entry_is_traced_again_and_replaced(store):
     assert TRACES == ["plain"]
     after = exported.stats()
     assert after["unreadable"] == before["unreadable"] + 1 and after["exported"] == before["exported"] + 1
-    assert exported._read(path) is not None and sorted(store.iterdir()) == [path]  # whole again, no temporaries
+    assert exported._read(path) is not None  # whole again
+    assert sorted(store.iterdir()) == sorted([path] + _executables(store))  # no temporaries
     TRACES.clear()
     np.testing.assert_array_equal(exported.Persistent(_plain, "test_damaged")(a, 1.0, 1.0), out)
     assert TRACES == []
+
+
+def _executables(folder: Path) -> list[Path]:
+    return sorted(folder.glob(f"*{exported.EXE_SUFFIX}")) if folder.exists() else []
+
+
+def test_a_new_wrapper_loads_the_stored_executable_without_lowering(store, monkeypatch):
+    """Beside the computation the store keeps its executable for this host: a fresh wrapper (a
+    fresh process) loads it and neither lowers nor compiles; a damaged one is compiled again and
+    replaced; the results are the plain jit's, bit for bit."""
+    a = jnp.linspace(0.0, 2.0, 7)
+    ref = _plain(a, 0.25, 3.0)
+    before = exported.stats()
+    out = exported.Persistent(_plain, "test_exe")(a, 0.25, 3.0)
+    np.testing.assert_array_equal(out, ref)
+    (exe,) = _executables(store)
+    assert exported.stats()["compiled"] == before["compiled"] + 1
+    assert exe.name.startswith(_files(store)[0].name.removesuffix(exported.SUFFIX) + "-")
+
+    lowered = []
+    real_lower = jax.stages.Traced.lower
+    monkeypatch.setattr(jax.stages.Traced, "lower", lambda self, *a, **k: lowered.append(1) or real_lower(self, *a, **k))
+    TRACES.clear()
+    out2 = exported.Persistent(_plain, "test_exe")(a, 0.25, 3.0)
+    np.testing.assert_array_equal(out2, ref)
+    assert TRACES == [] and lowered == []
+    assert exported.stats()["executables"] == before["executables"] + 1
+
+    good = exe.read_bytes()
+    exe.write_bytes(good[: len(good) // 2])  # truncated
+    np.testing.assert_array_equal(exported.Persistent(_plain, "test_exe")(a, 0.25, 3.0), ref)
+    after = exported.stats()
+    assert after["unreadable"] == before["unreadable"] + 1 and after["compiled"] == before["compiled"] + 2
+    assert exe.read_bytes() != good[: len(good) // 2] and _executables(store) == [exe]
+
+    # another host (CPU flags, XLA flags): another executable, never the stored one
+    monkeypatch.setenv("XLA_FLAGS", (__import__("os").environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_fast_math=false").strip())
+    exported._host_digest.cache_clear()
+    try:
+        np.testing.assert_array_equal(exported.Persistent(_plain, "test_exe")(a, 0.25, 3.0), ref)
+        assert len(_executables(store)) == 2
+    finally:
+        monkeypatch.undo()
+        exported._host_digest.cache_clear()
 
 
 def test_the_environment_variable_turns_the_store_off(tmp_path, monkeypatch):

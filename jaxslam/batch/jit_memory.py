@@ -54,7 +54,10 @@ def release_compiled(fraction: float = 0.4, force: bool = False) -> bool:
         log.info("%d of %d memory mappings in use: clearing JAX's compiled-function caches", n, limit)
     import jax
 
+    from jaxslam import exported
+
     jax.clear_caches()
+    exported.forget_executables()  # the executables the store's wrappers hold
     gc.collect()
     return True
 

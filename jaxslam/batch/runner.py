@@ -17,15 +17,21 @@ after every finished mission, so an interrupted batch leaves a valid index of wh
 * **Determinism**: a task carries only the mission path, the configuration and output options
   (no arrays); every mission is computed by the same code on the CPU in a fresh process state,
   so the estimates are bit-identical with 1 worker (in the calling process), N spawned worker
-  processes and Ray workers. Worker processes are started with ``spawn`` (JAX is not fork-safe).
+  processes and Ray workers. Worker processes are forked from the driver when that is safe (no
+  JAX backend initialised and no other thread running in it, as in ``jaxslam reprocess``:
+  :func:`worker_start_method`), which saves each worker the interpreter start-up and the imports
+  (~1-2 s of a batch's critical path); else they are started with ``spawn`` (a process that has
+  run JAX computations is not fork-safe).
 * **Compile once**: every worker enables JAX's persistent compilation cache
   (:func:`enable_compilation_cache`, default folder :func:`default_cache_dir`); with the
   pipeline's fixed chunk shapes a mission of any length reuses the compiled chunk, and a new
   worker process loads it from the cache instead of compiling. Beside it (``<cache>/exported``)
   :mod:`jaxslam.exported` keeps the traced computations of the big functions (filter engine,
   smoother linearisation and preintegration), which a new worker loads instead of tracing.
-* **No oversubscription**: spawned workers get native thread pools (BLAS, OpenMP) of
-  ``cpus // workers`` threads each unless the environment sets them (:func:`worker_thread_env`).
+* **No oversubscription**: workers get native thread pools (BLAS, OpenMP) of
+  ``cpus // workers`` threads each unless the environment sets them (:func:`worker_thread_env`;
+  a forked worker also resizes the pools of the libraries the driver had loaded already, with
+  ``threadpoolctl``).
 
 Ray (optional extra ``jaxslam[ray]``): ``ray="auto"`` starts a private local runtime with
 ``num_cpus=workers`` and its temporary files under ``/tmp/jaxslam-ray-<uid>`` (never the home
@@ -46,6 +52,7 @@ import json
 import logging
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
@@ -670,10 +677,49 @@ def process_task(task: MissionTask) -> dict:
     return record_from_summary(task.name, summary, skipped=False)
 
 
-def _worker_init(cache_dir: Optional[str], level: int) -> None:
-    """Spawned worker: logging like the driver, cache on before the first compilation."""
+def _worker_init(cache_dir: Optional[str], level: int, threads: Optional[int] = None) -> None:
+    """Worker process: logging like the driver, cache on before the first compilation. A forked
+    worker (``threads`` given) inherits the native thread pools of the libraries the driver had
+    loaded (numpy's OpenBLAS, sized when it loaded, before :func:`worker_thread_env`): resized
+    here to ``threads``, the share a spawned worker gets from its environment."""
     logging.getLogger("jaxslam").setLevel(level)
+    if threads is not None:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=threads)
     enable_compilation_cache(cache_dir)
+
+
+START_ENV_VAR = "JAXSLAM_WORKER_START"
+"""``fork`` / ``spawn`` force how :func:`run_batch` starts its local worker processes (default:
+:func:`worker_start_method` decides)."""
+
+
+def _jax_initialised() -> bool:
+    """Whether this process has initialised a JAX backend (threads, device buffers): forking it
+    then may deadlock the child. Importing JAX does not initialise one."""
+    xb = sys.modules.get("jax._src.xla_bridge")
+    if xb is None:
+        return False
+    probe = getattr(xb, "backends_are_initialized", None)
+    return True if probe is None else bool(probe())  # unknown JAX internals: assume the worst
+
+
+def worker_start_method() -> str:
+    """``"fork"`` when forking this process is safe: the platform forks, no JAX backend is
+    initialised here (:func:`_jax_initialised`) and no other Python thread runs (a lock held by a
+    thread at the fork stays locked in the child); else ``"spawn"``. :data:`START_ENV_VAR`
+    overrides (``fork`` is still refused when JAX is initialised)."""
+    import multiprocessing as mp
+
+    forced = os.environ.get(START_ENV_VAR, "").strip().lower()
+    if forced not in ("", "fork", "spawn"):
+        raise ValueError(f"{START_ENV_VAR}={forced!r}: expected 'fork' or 'spawn'")
+    if forced == "spawn" or "fork" not in mp.get_all_start_methods() or _jax_initialised():
+        return "spawn"
+    if forced == "fork":
+        return "fork"
+    return "fork" if threading.active_count() == 1 else "spawn"
 
 
 def is_done(task: MissionTask) -> Optional[dict]:
@@ -838,7 +884,10 @@ def run_batch(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(tasks), desc="missions", unit="mission", disable=None)
+        class _Bar(tqdm):  # no monitor thread: workers are forked only from a single-threaded driver
+            monitor_interval = 0
+
+        bar = _Bar(total=len(tasks), desc="missions", unit="mission", disable=None)
 
     def finish(i: int, rec: dict) -> None:
         records[i] = rec
@@ -917,10 +966,12 @@ def _run_pool_inner(tasks, todo, finish, workers: int, cache: Optional[str]) -> 
     level = logging.getLogger("jaxslam").getEffectiveLevel()
     pending = list(todo)
     while pending:
-        ctx = mp.get_context("spawn")
+        method = worker_start_method()
+        ctx = mp.get_context(method)
+        init = (cache, level, max(1, _cpu_count() // workers) if method == "fork" else None)
+        log.debug("starting %d worker processes (%s)", min(workers, len(pending)), method)
         with cf.ProcessPoolExecutor(
-            max_workers=min(workers, len(pending)), mp_context=ctx, initializer=_worker_init,
-            initargs=(cache, level),
+            max_workers=min(workers, len(pending)), mp_context=ctx, initializer=_worker_init, initargs=init,
         ) as pool:
             futs = {pool.submit(process_task, tasks[i]): i for i in pending}
             broken = []
@@ -935,8 +986,10 @@ def _run_pool_inner(tasks, todo, finish, workers: int, cache: Optional[str]) -> 
         # a worker died (killed, out of memory, crash in native code): the pool cannot tell
         # which task killed it. Run each unfinished task alone, in its own pool, once.
         for i in sorted(broken):
-            with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_worker_init,
-                                        initargs=(cache, level)) as pool:
+            method = worker_start_method()
+            init = (cache, level, max(1, _cpu_count() // workers) if method == "fork" else None)
+            with cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context(method),
+                                        initializer=_worker_init, initargs=init) as pool:
                 try:
                     finish(i, pool.submit(process_task, tasks[i]).result())
                 except BrokenProcessPool as exc:

@@ -22,6 +22,7 @@ from typing import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from jaxslam.filters.gaussian import cho_solve, nis_and_loglik, safe_cholesky, symmetrize
@@ -29,6 +30,7 @@ from jaxslam.kernels import _ins as _kins
 from jaxslam.lie import so3
 from jaxslam.models import ins
 from jaxslam.models.discretize import van_loan, van_loan_auto, van_loan_series
+from jaxslam.shapes import device_array
 
 __all__ = [
     "FilterState",
@@ -60,7 +62,9 @@ class PendingCov(eqx.Module):
     @staticmethod
     def zeros(dtype=jnp.float64) -> "PendingCov":
         return PendingCov(
-            SR=jnp.zeros((3, 3), dtype), SRf=jnp.zeros(3, dtype), T=jnp.zeros((), dtype)
+            # host zeros transferred: eager jnp.zeros compile in every process (`device_array`)
+            SR=device_array(np.zeros((3, 3), dtype)), SRf=device_array(np.zeros(3, dtype)),
+            T=device_array(np.zeros((), dtype)),
         )
 
 

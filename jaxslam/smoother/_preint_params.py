@@ -9,16 +9,20 @@ from typing import Literal
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from jaxslam.lie import so3
+from jaxslam.shapes import device_array
 
 ErrorMode = Literal["logmap", "componentwise", "legacy"]
 _MODES = ("logmap", "componentwise", "legacy")
 
 
 def _mat(x) -> Array:
-    return jnp.asarray(x, dtype=jnp.float64)
+    if isinstance(x, jnp.ndarray):  # JAX arrays and tracers
+        return jnp.asarray(x, dtype=jnp.float64)
+    return device_array(np.asarray(x, dtype=np.float64))  # host values: no eager conversion
 
 
 class PreintegrationParams(eqx.Module):
@@ -65,7 +69,7 @@ class PreintegrationParams(eqx.Module):
         body_P_sensor=None,
         imu_factor_error_mode: str = "logmap",
     ):
-        eye = jnp.eye(3, dtype=jnp.float64)
+        eye = device_array(np.eye(3))
         # GTSAM's constructor defaults: identity measurement/integration covariances.
         self.n_gravity = _mat(n_gravity)
         self.accelerometer_covariance = eye if accelerometer_covariance is None else _mat(accelerometer_covariance)

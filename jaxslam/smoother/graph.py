@@ -39,6 +39,7 @@ from jaxtyping import Array, Float
 
 from jaxslam import exported
 from jaxslam.lie import se2, se3
+from jaxslam.shapes import device_array
 from jaxslam.smoother.noise import AbstractRobustLoss, Gaussian
 
 __all__ = [
@@ -510,9 +511,9 @@ class Graph:
 
 
 def _int32(a) -> jax.Array:
-    """Host index array as an int32 device array (converted by numpy: an eager
-    ``jnp.asarray(a, dtype=int32)`` compiles a conversion per shape in every new process)."""
-    return jnp.asarray(np.asarray(a, dtype=np.int32))
+    """Host index array as an int32 device array (converted by numpy and transferred: an eager
+    ``jnp.asarray`` compiles a conversion per shape in every new process, `device_array`)."""
+    return device_array(np.asarray(a, dtype=np.int32))
 
 
 def _gather(values: Values, index: GraphIndex, g: int) -> tuple:

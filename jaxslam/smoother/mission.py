@@ -66,7 +66,7 @@ from jaxslam.filters.eskf import FilterState
 from jaxslam.lie import se3, slerp, so3
 from jaxslam.models.discretize import discrete_gauss_markov_var
 from jaxslam.pipeline import Prepared  # noqa: F401  (type of `prep`)
-from jaxslam.shapes import bucket, pad_rows, rowwise
+from jaxslam.shapes import bucket, device_array, pad_rows, rowwise
 from jaxslam.smoother import imu_factors, noise
 from jaxslam.smoother.graph import POSE3, FactorData, FactorKind, Factors, Graph, Values
 from jaxslam.smoother.preintegration import PreintegrationParams, TangentPreintegration, integrate_intervals
@@ -349,11 +349,11 @@ def filter_prior(fs0: FilterState) -> dict:
     J = _to_gtsam_tangent(Rf0)
     P0 = J @ np.asarray(fs0.P) @ J.T
     return {
-        "T": np.asarray(se3.from_rt(jnp.asarray(Rf0), jnp.asarray(fs0.x.p))),
+        "T": np.asarray(_from_rt_one(device_array(Rf0), device_array(fs0.x.p))),
         "v": np.asarray(fs0.x.v),
         "b": np.concatenate([np.asarray(fs0.x.ba), np.asarray(fs0.x.bg)]),
         "d0": np.zeros(15),
-        "sqrt_info": np.asarray(noise.Gaussian.covariance(jnp.asarray(P0)).sqrt_info),
+        "sqrt_info": np.asarray(_sqrt_info_of_covariance(device_array(P0))),
     }
 
 
@@ -376,7 +376,7 @@ def events_problem(cfg: Config, origin_lla: np.ndarray, ev: Events, key_ev: np.n
     N = int(np.ceil(lengths.max() / 16) * 16)  # shared padded length (a multiple of 16)
 
     imu = cfg.imu
-    g = float(geodesy.normal_gravity(origin_lla[0], origin_lla[2]))
+    g = float(geodesy.normal_gravity_jit(origin_lla[0], origin_lla[2]))
     pparams = PreintegrationParams.make_shared_d(
         g,
         accelerometer_covariance=np.eye(3) * imu.accelerometer_noise_density**2,
@@ -484,18 +484,18 @@ def _window_graph(
         bias_hat[:m] = init["b"][:m]
     pims = _integrate(
         prob.pparams,
-        jnp.asarray(bias_hat),
-        jnp.asarray(prob.acc[idx]),
-        jnp.asarray(prob.gyro[idx]),
-        jnp.asarray(np.where(mask, prob.dt[idx], 0.0)),
-        jnp.asarray(mask),
+        device_array(bias_hat),
+        device_array(prob.acc[idx]),
+        device_array(prob.gyro[idx]),
+        device_array(np.where(mask, prob.dt[idx], 0.0)),
+        device_array(mask),
     )
     if Kp != Kb:
         pims = jax.tree_util.tree_map(lambda a: a[:Kb], pims)
     # the graph vmaps over every leaf of a factor's params: give the shared
     # PreintegrationParams a leading axis too
     pims = type(pims)(
-        jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (Kb,) + jnp.shape(a)), prob.pparams),
+        jax.tree_util.tree_map(lambda a: device_array(np.broadcast_to(np.asarray(a), (Kb,) + np.shape(a))), prob.pparams),
         pims.preint,
         pims.covariance,
     )
@@ -504,7 +504,7 @@ def _window_graph(
     inv_sd = 1.0 / prob.bias_sd[ints]
     if Kb != K:  # zero-length padding intervals: zero weight (their covariance is zero)
         live = np.arange(Kb) < K
-        imu_noise = noise.Gaussian(jnp.asarray(np.where(live[:, None, None], np.asarray(imu_noise.sqrt_info), 0.0)))
+        imu_noise = noise.Gaussian(device_array(np.where(live[:, None, None], np.asarray(imu_noise.sqrt_info), 0.0)))
         inv_sd = pad_rows(inv_sd, Kb, 0.0)
     imu_f = Factors(
         imu_factors.IMU_FACTOR, np.stack([kk, kk, kk + 1, kk + 1, kk], 1), FactorData(pims, imu_noise)
@@ -512,8 +512,8 @@ def _window_graph(
     bias_f = Factors.create(
         imu_factors.BIAS_BETWEEN_FACTOR,
         np.stack([kk, kk + 1], 1),
-        jnp.asarray(np.zeros((Kb, 6))),
-        noise.Gaussian(jnp.asarray(np.einsum("ki,ij->kij", inv_sd, np.eye(6)))),
+        device_array(np.zeros((Kb, 6))),
+        noise.Gaussian(device_array(np.einsum("ki,ij->kij", inv_sd, np.eye(6)))),
     )
     lo, hi = np.searchsorted(prob.gnss_key, [k0, k1])
     gk = prob.gnss_key[lo:hi] - k0
@@ -525,18 +525,18 @@ def _window_graph(
         gp = {k: np.concatenate([v, np.zeros((n_pad,) + v.shape[1:])]) for k, v in gp.items()}
         gL = np.concatenate([gL, np.zeros((n_pad, 3, 3))])  # zero weight: no cost, no information
     gnss_f = Factors.create(
-        GNSS_FACTOR, np.stack([gk, gk], 1), {k: jnp.asarray(v) for k, v in gp.items()}, noise.Gaussian(jnp.asarray(gL))
+        GNSS_FACTOR, np.stack([gk, gk], 1), {k: device_array(v) for k, v in gp.items()}, noise.Gaussian(device_array(gL))
     )
     prior_f = Factors.create(
         MARGINAL_PRIOR,
         np.array([[0, 0, 0]]),
-        {k: jnp.asarray(prior[k])[None] for k in ("T", "v", "b", "d0")},
-        noise.Gaussian(jnp.asarray(prior["sqrt_info"])[None]),
+        {k: device_array(np.asarray(prior[k])[None]) for k in ("T", "v", "b", "d0")},
+        noise.Gaussian(device_array(np.asarray(prior["sqrt_info"])[None])),
     )
     factors = [prior_f, imu_f, bias_f, gnss_f]
     # padding keyframes start as copies of the last one: every padding residual is exactly zero
-    T = np.array(_from_rt(jnp.asarray(pad_rows(prob.R[k0:k1], Wb, prob.R[k1 - 1])),
-                          jnp.asarray(pad_rows(prob.p[k0:k1], Wb, prob.p[k1 - 1]))))
+    T = np.array(_from_rt(device_array(pad_rows(prob.R[k0:k1], Wb, prob.R[k1 - 1])),
+                          device_array(pad_rows(prob.p[k0:k1], Wb, prob.p[k1 - 1]))))
     v = pad_rows(prob.v[k0:k1], Wb, prob.v[k1 - 1])
     b = pad_rows(prob.bias[k0:k1], Wb, prob.bias[k1 - 1])
     if init is not None:
@@ -547,8 +547,8 @@ def _window_graph(
         factors.append(Factors.create(
             MARGINAL_PRIOR,
             np.stack([kb, kb, kb], 1),
-            {"T": jnp.asarray(T), "v": jnp.asarray(v), "b": jnp.asarray(b), "d0": jnp.asarray(np.zeros((Wb, 15)))},
-            noise.Gaussian(jnp.asarray(np.einsum("k,ij->kij", (kb >= W).astype(float), np.eye(15)))),
+            {"T": device_array(T), "v": device_array(v), "b": device_array(b), "d0": device_array(np.zeros((Wb, 15)))},
+            noise.Gaussian(device_array(np.einsum("k,ij->kij", (kb >= W).astype(float), np.eye(15)))),
         ))
     graph = Graph(factors, {POSE3: Wb, VEL: Wb, BIAS: Wb})
     return graph, Values.create({POSE3: T, VEL: v, BIAS: b})
@@ -557,6 +557,16 @@ def _window_graph(
 @jax.jit
 def _from_rt(R, p):
     return jax.vmap(se3.from_rt)(R, p)
+
+
+# host-side calls, jitted: run eagerly, each of their operations would be compiled separately
+# in every process
+_from_rt_one = jax.jit(se3.from_rt)
+
+
+@jax.jit
+def _sqrt_info_of_covariance(P):
+    return noise.Gaussian.covariance(P).sqrt_info
 
 
 @exported.persistent("keyframe_solution_arrays")
@@ -573,7 +583,7 @@ def keyframe_fields(T, v, b, covs, origin_lla) -> dict:
     (n, 15, 15) in GTSAM's tangent, mapped to the error state (symmetrised)."""
     T = np.asarray(T)
     P = _from_gtsam_tangent_cov(T[:, :3, :3], covs)
-    q, lla = rowwise(_solution_arrays, T, shared=(jnp.asarray(origin_lla),))
+    q, lla = rowwise(_solution_arrays, T, shared=(device_array(origin_lla),))
     b = np.asarray(b)
     return {"lla": lla, "p_ned": T[:, :3, 3], "v_ned": np.asarray(v), "q_ned_frd": q, "accel_bias": b[:, :3],
             "gyro_bias": b[:, 3:], "P": 0.5 * (P + np.swapaxes(P, 1, 2))}
@@ -954,7 +964,8 @@ def smooth_log(log, cfg: Config, filt: NavSolution, fixed_lag: Optional[FixedLag
 
     prep = pipeline.prepare(log, cfg) if prep is None else prep
     fs0 = pipeline.initial_filter_state(
-        prep, jnp.asarray(cfg.imu.initial_accel_bias), jnp.asarray(cfg.imu.initial_gyro_bias)
+        prep, device_array(np.asarray(cfg.imu.initial_accel_bias, dtype=np.float64)),
+        device_array(np.asarray(cfg.imu.initial_gyro_bias, dtype=np.float64)),
     )
     if fixed_lag is not None:
         return smooth_mission_fixed_lag(cfg, prep, filt, fs0, fixed_lag)
