@@ -246,3 +246,53 @@ def test_a_store_name_belongs_to_one_function():
     exported.Persistent(_plain, "test_unique")  # the same function again: a fresh wrapper
     with pytest.raises(ValueError, match="test_unique"):
         exported.Persistent(jax.jit(lambda a: a), "test_unique")
+
+
+_STORE_SCRIPT = """
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+import jaxslam  # float64
+from jaxslam import exported
+from jaxslam.batch.runner import enable_compilation_cache
+
+@jax.jit
+def f(a, k):  # a fusion feeding a dot: the kernel the re-serialized copy loses
+    return jnp.concatenate([jnp.sin(a), jnp.cos(a)]).reshape(2, -1).T @ jnp.full(2, k)
+
+enable_compilation_cache(sys.argv[1])
+if sys.argv[2] == "jax-cache-only":  # exported and run, its executable left to JAX's cache
+    def no_host():
+        raise RuntimeError("no host description")
+    exported._host_digest = no_host
+out = exported.Persistent(f, "test_exe_subprocess")(jnp.linspace(0.0, 1.0, 50), 2.0)
+print(json.dumps({"out": np.asarray(out).tolist(), "stats": exported.stats()}))
+"""
+
+
+def test_a_stored_executable_runs_when_the_jax_cache_was_warm(tmp_path):
+    """The executable is stored from a fresh compilation even when JAX's compilation cache
+    already holds it (an executable the cache returned cannot be serialized again in jaxlib
+    0.10.2: the copy fails when run), and a third process runs the stored one: three fresh
+    processes sharing one cache folder, equal results."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    def run(mode):
+        r = subprocess.run([sys.executable, "-c", _STORE_SCRIPT, str(tmp_path / "cache"), mode],
+                           capture_output=True, text=True, timeout=300, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+        assert r.returncode == 0, r.stderr[-3000:]
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    warm = run("jax-cache-only")  # the computation stored, its executable in JAX's cache only
+    assert warm["stats"]["exported"] == 1 and warm["stats"]["compiled"] == 0, warm
+    assert list((tmp_path / "cache" / "exported").glob(f"*{exported.EXE_SUFFIX}")) == []
+    first = run("store")  # JAX's cache warm: the executable is compiled outside it and stored
+    assert first["stats"]["loaded"] == 1 and first["stats"]["compiled"] == 1, first
+    second = run("store")
+    assert second["stats"]["executables"] == 1 and second["stats"]["compiled"] == 0, second
+    a = np.linspace(0.0, 1.0, 50)
+    ref = 2.0 * (np.sin(a) + np.cos(a))
+    assert warm["out"] == first["out"] == second["out"]
+    np.testing.assert_allclose(second["out"], ref, rtol=1e-14, atol=1e-15)
