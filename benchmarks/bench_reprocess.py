@@ -29,15 +29,19 @@ What is measured
 * **Batch**: N copies of one simulated mission (different file names) through
   ``jaxslam.batch.run_batch``, each batch in a fresh driver process: first with 1 worker and an
   empty JAX compilation cache (the cold batch: its first mission compiles and fills the cache),
-  then ``force`` reruns on 1 worker (in the driver) and 2 spawned workers, both loading the
-  compiled executables from the warm cache (and the traced computations of the big functions
-  from the store beside it, `jaxslam.exported`). Reported: batch
+  then ``force`` reruns on 1 worker (in the driver) and 2 forked workers, both loading the
+  compiled executables from the store beside the warm cache (`jaxslam.exported`), as interleaved
+  pairs, (1, 2), (2, 1), ... (``--batch-pairs``; 3 by default, 1 in smoke): the speed-up is the
+  median of the pairs' ratios (on this shared machine one pair's ratio moved between 1.45 and
+  2.2 within an hour). Reported: batch
   wall time, speed-up 2 vs 1 worker, and per mission seconds (the first mission of the cold batch
   against the others shows what compilation costs and that later missions do not pay it). A
-  worker's first mission still costs more with a warm cache (loading ~110 executables, the
-  small functions' tracing, first imports: ~5 s here), once per worker process: the speed-up of n missions on 2 workers is
+  worker's first mission still costs more with a warm cache (loading the executables, first
+  imports and figures: 1.5-3.7 s here), once per worker process: the speed-up of n missions on 2 workers is
   bounded by ``(F + (n-1) m) / (F + (n/2-1) m)`` for a first mission F and the others m, printed
-  next to it. It is therefore run for short (5 min) and realistic (30 min) missions.
+  next to it. It is therefore run for short (5 min) and realistic (30 min) missions. Before each
+  pair, the machine's own 2-vs-1 scaling is measured on a fixed CPU-bound loop
+  (:func:`machine_scaling`) and printed with the batch's (``batch / machine``).
 
 The machine is shared: absolute seconds only mean something next to the ratios and the load
 average printed with them (``_common.machine_info``).
@@ -57,6 +61,7 @@ from pathlib import Path
 sys.path.insert(0, os.path.dirname(__file__))
 
 import jaxslam  # noqa: F401,E402
+import numpy as np  # noqa: E402
 from _common import CompileCounter, emit, machine_info, table  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -167,7 +172,12 @@ def mission_end_to_end_default_pool(mcap: Path, work: Path, smoother: str, timeo
     return row
 
 
-def batch(mcap: Path, work: Path, n: int) -> list[dict]:
+def batch(mcap: Path, work: Path, n: int, pairs: int = 1, ref_loop: int = 150_000) -> list[dict]:
+    """The batch of ``n`` copies of ``mcap``: a cold run (1 worker, fills the persistent cache),
+    then ``pairs`` warm pairs of 1 and 2 workers, the order alternating (1, 2), (2, 1), ... so
+    that a drift of the shared machine's speed during the run weighs on both sides alike; before
+    each pair, :func:`machine_scaling` (``ref_loop`` iterations) measures what 2 processes get
+    from this machine at that moment."""
     files = []
     for i in range(n):
         p = work / f"mission{i:02d}.mcap"
@@ -177,15 +187,54 @@ def batch(mcap: Path, work: Path, n: int) -> list[dict]:
     out = []
     # every batch runs in a fresh driver process (as ``jaxslam reprocess`` does), so that none
     # profits from this process's in-memory jit cache: the cold run fills the persistent cache,
-    # the warm runs (1 worker: in the driver; 2: spawned workers) load from it
-    for label, workers, force in (("cold cache, 1 worker", 1, False), ("warm, 1 worker", 1, True),
-                                  ("warm, 2 workers", 2, True)):
+    # the warm runs (1 worker: in the driver; 2: forked workers) load from it
+    runs = [("cold cache, 1 worker", 1, False, None)]
+    for k in range(pairs):
+        order = (1, 2) if k % 2 == 0 else (2, 1)
+        runs += [(f"warm, {w} worker{'s' if w > 1 else ''}", w, True, k) for w in order]
+    for i, (label, workers, force, pair) in enumerate(runs):
+        # the machine's own 2-vs-1 scaling, measured just before each pair
+        ref = machine_scaling(ref_loop) if pair is not None and runs[i - 1][3] != pair else None
         res = _batch_subprocess(files, work / "batch", cache, workers, force)
-        out.append({"run": label, "workers": workers, "missions": n, "batch_s": res["seconds"],
+        out.append({"run": label, "pair": pair, "workers": workers, "missions": n, "batch_s": res["seconds"],
                     "driver_s": res["driver_s"], "first_mission_s": res["mission_s"][0],
                     "other_missions_mean_s": sum(res["mission_s"][1:]) / max(1, n - 1),
-                    "failed": res["failed"]})
+                    "failed": res["failed"], "machine_2v1": None if ref is None else ref["speedup"]})
     return out
+
+
+_REFERENCE_LOOP = (
+    "import time\n"
+    "import numpy as np\n"
+    "a = np.random.default_rng(0).standard_normal((64, 64))\n"
+    "t = time.perf_counter()\n"
+    "s = 0.0\n"
+    "for i in range({n}):\n"
+    "    s += float((a @ a)[0, 0]) + sum(j * j for j in range(50))\n"
+    "print(time.perf_counter() - t)\n"
+)
+
+
+def machine_scaling(n: int = 150_000) -> dict:
+    """The machine's own speed-up of 2 processes over 1 on a fixed single-threaded CPU-bound
+    loop (Python and small numpy products, like a mission's host work; BLAS pinned to one
+    thread): one process alone, then two at once; ``2 t_alone / max(t_two)``. A shared 2-core
+    machine does not always give 2 processes 2 cores' worth (on 2026-12-25 the same loop ran
+    0.88-1.9x slower beside a copy of itself, minute to minute), so each batch pair is
+    preceded by this reference, and the batch speed-up is read against it."""
+    import subprocess
+
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    code = _REFERENCE_LOOP.format(n=n)
+
+    def run(k: int) -> list[float]:
+        ps = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env)
+              for _ in range(k)]
+        return [float(p.communicate()[0]) for p in ps]
+
+    alone = run(1)[0]
+    two = run(2)
+    return {"alone_s": alone, "two_s": max(two), "speedup": 2.0 * alone / max(two)}
 
 
 def _batch_subprocess(files, outdir: Path, cache: Path, workers: int, force: bool) -> dict:
@@ -273,29 +322,47 @@ def memory_scaling(work: Path, hours: list[float], smoother: str, segment_minute
     return rows
 
 
-def _batches(work: Path, batch_n: int, lengths: list[float]) -> int:
-    """The batch of ``batch_n`` copies of a simulated mission, once per mission length."""
+def _batches(work: Path, batch_n: int, lengths: list[float], pairs: int, ref_loop: int = 150_000) -> int:
+    """The batch of ``batch_n`` copies of a simulated mission, once per mission length, with
+    ``pairs`` interleaved warm pairs of 1 and 2 workers (the speed-up: their median ratio)."""
     for batch_s in lengths:
         short = work / f"short{batch_s:.0f}.mcap"
         simulate(short, batch_s, 10.0 if batch_s <= 600 else 60.0, seed=3)
         bw = work / f"batchwork{batch_s:.0f}"
         bw.mkdir(exist_ok=True)
-        brows = batch(short, bw, batch_n)
+        brows = batch(short, bw, batch_n, pairs, ref_loop)
         for r in brows:
             emit({"bench": "batch", "mission_s": batch_s, **r})
-        table(brows, [("run", "run"), ("missions", "missions"), ("batch_s", "batch s"),
+        table(brows, [("run", "run"), ("pair", "pair"), ("missions", "missions"), ("batch_s", "batch s"),
                       ("driver_s", "with start-up s"), ("first_mission_s", "first mission s"),
-                      ("other_missions_mean_s", "other missions mean s"), ("failed", "failed")],
+                      ("other_missions_mean_s", "other missions mean s"), ("failed", "failed"),
+                      ("machine_2v1", "machine 2v1")],
               title=f"batch of {batch_n} x {batch_s:.0f} s missions (ESKF)")
-        speedup = brows[1]["batch_s"] / brows[2]["batch_s"]
-        # what bounds the speed-up: with F the first mission of a worker (cache loads, tracing),
-        # m the others, 1 worker takes F + (n-1) m, 2 workers F + (n/2-1) m plus their start-up
-        f, m = brows[1]["first_mission_s"], brows[1]["other_missions_mean_s"]
+        ratios = []
+        for k in sorted({r["pair"] for r in brows if r["pair"] is not None}):
+            one = next(r for r in brows if r["pair"] == k and r["workers"] == 1)
+            two = next(r for r in brows if r["pair"] == k and r["workers"] == 2)
+            ratios.append(one["batch_s"] / two["batch_s"])
+        speedup = float(np.median(ratios))
+        machine = [r["machine_2v1"] for r in brows if r["machine_2v1"] is not None]
+        machine_med = float(np.median(machine))
+        # what bounds the speed-up: with F the first mission of a worker (cache loads, imports,
+        # first figures), m the others, 1 worker takes F + (n-1) m, 2 workers F + (n/2-1) m
+        # plus their start-up (medians over the warm 1-worker runs)
+        w1 = [r for r in brows if r["pair"] is not None and r["workers"] == 1]
+        f = float(np.median([r["first_mission_s"] for r in w1]))
+        m = float(np.median([r["other_missions_mean_s"] for r in w1]))
         bound = (f + (batch_n - 1) * m) / (f + (batch_n / 2 - 1) * m)
-        print(f"speed-up 2 workers vs 1 (warm cache, {batch_s:.0f}-s missions): {speedup:.2f}x "
-              f"(target >= 1.8 on 2 free cores; bound from the 1-worker run's first {f:.1f} s and other "
-              f"missions {m:.1f} s, without the workers' start-up: {bound:.2f}x)")
-        emit({"bench": "batch_speedup", "mission_s": batch_s, "speedup_2_vs_1": speedup, "bound": bound})
+        print(f"speed-up 2 workers vs 1 (warm cache, {batch_s:.0f}-s missions): median {speedup:.2f}x over "
+              f"{len(ratios)} interleaved pair(s) ({', '.join(f'{x:.2f}' for x in ratios)}; target >= 1.8 on "
+              f"2 free cores; bound from the 1-worker runs' first {f:.1f} s and other missions {m:.1f} s, "
+              f"without the workers' start-up: {bound:.2f}x)")
+        print(f"the machine's own 2-vs-1 scaling before each pair (reference CPU loop): "
+              f"{', '.join(f'{x:.2f}' for x in machine)} (median {machine_med:.2f}x); batch / machine "
+              f"{speedup / machine_med:.2f}")
+        emit({"bench": "batch_speedup", "mission_s": batch_s, "speedup_2_vs_1": speedup,
+              "pair_ratios": ratios, "bound": bound, "machine_2v1": machine,
+              "batch_over_machine": speedup / machine_med})
     return 0
 
 
@@ -316,17 +383,21 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-minutes", type=float, nargs="+", metavar="MIN",
                     help="mission length of the batch of 8, one batch per value (default: 5 30; "
                          "smoke: a batch of 4 x 20 s)")
+    ap.add_argument("--batch-pairs", type=int, default=None, metavar="K",
+                    help="interleaved warm pairs of 1 and 2 workers per batch (default 3; smoke 1)")
     args = ap.parse_args(argv)
     smoother = args.smoother or "batch"
     mission_s, batch_n = (30.0, 4) if args.smoke else (3600.0, 8)
     batch_lengths = [m * 60.0 for m in args.batch_minutes] if args.batch_minutes else (
         [20.0] if args.smoke else [300.0, 1800.0])
+    pairs = args.batch_pairs or (1 if args.smoke else 3)
+    ref_loop = 20_000 if args.smoke else 150_000  # the reference loop: ~0.3 s / ~2 s alone
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_reprocess_"))
     work.mkdir(parents=True, exist_ok=True)
     emit({"bench": "reprocess", "smoke": args.smoke, **machine_info()})
     try:
         if args.only_batch:
-            return _batches(work, batch_n, batch_lengths)
+            return _batches(work, batch_n, batch_lengths, pairs, ref_loop)
         hours = args.memory_hours or ([0.01, 0.02] if args.smoke else [0.25, 0.5, 1.0])
         seg_min = args.memory_segment_minutes or (0.25 if args.smoke else 20.0)
         mrows = memory_scaling(work, hours, "fixed_lag", seg_min, smoke=args.smoke)
@@ -379,7 +450,7 @@ def main(argv=None) -> int:
         if args.no_batch:
             return 0
 
-        _batches(work, batch_n, batch_lengths)
+        _batches(work, batch_n, batch_lengths, pairs, ref_loop)
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
