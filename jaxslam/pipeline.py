@@ -70,11 +70,6 @@ class Prepared:
     yaw_stream: bool = False  # the timeline's last stream is AHRS yaw (imu.orientation_yaw_*)
 
 
-
-# host-side calls of traceable helpers, jitted: run eagerly, each of their operations would be
-# compiled separately in every process (one executable here)
-_euler_to_matrix = jax.jit(euler.euler_to_matrix)
-
 def _antenna_roles(log: MissionLog, cfg: Config) -> tuple[str, ...]:
     roles = ["gnss_primary"]
     sec = log.gnss.get("secondary")
@@ -101,7 +96,7 @@ def mounted_imu(log: MissionLog, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     rpy = np.deg2rad(np.asarray(cfg.imu.mounting_rpy_deg, dtype=float))
     if not np.any(rpy):
         return log.imu.gyro_frd, log.imu.accel_frd
-    R = np.asarray(_euler_to_matrix(device_array(rpy)))
+    R = np.asarray(euler.euler_to_matrix_jit(device_array(rpy)))
     return log.imu.gyro_frd @ R.T, log.imu.accel_frd @ R.T
 
 
@@ -121,10 +116,10 @@ def ahrs_yaw(log: MissionLog, cfg: Config, rate_hz: float, first: int = 0,
     idx = idx[int(first) :: ahrs_yaw_every(cfg, rate_hz)]
     if idx.size == 0:
         return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
-    R = np.asarray(_from_quat(jnp.asarray(np.asarray(q, np.float64)[idx])))
+    R = np.asarray(_from_quat(device_array(np.asarray(q, np.float64)[idx])))
     rpy = np.deg2rad(np.asarray(cfg.imu.mounting_rpy_deg, dtype=float))
     if np.any(rpy):  # R_ned_body = R_ned_imu R_imu_body, R_imu_body = R_body_imu^T
-        R = R @ np.asarray(_euler_to_matrix(device_array(rpy))).T
+        R = R @ np.asarray(euler.euler_to_matrix_jit(device_array(rpy))).T
     yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0]) - np.deg2rad(cfg.imu.orientation_yaw_offset_deg)
     yaw = np.arctan2(np.sin(yaw), np.cos(yaw))
     y = np.zeros((idx.size, 3))
@@ -308,13 +303,14 @@ def initial_filter_state(
 ) -> FilterState:
     """Initial nominal state from the alignment, biases as given (tunable), diagonal P0."""
     al = prep.alignment
-    s = device_array(al.sigmas) if sigmas is None else sigmas
     pending = PendingCov.zeros() if deferred else None
     x0 = ins.NavState(
         R=device_array(al.R), v=device_array(al.v), p=device_array(al.p), ba=accel_bias, bg=gyro_bias
     )
-    # host sigmas: P on the host (an eager jnp.diag compiles in every process)
-    P = device_array(np.diag(np.asarray(al.sigmas) ** 2)) if sigmas is None else jnp.diag(s**2)
+    if sigmas is None:  # the alignment's host sigmas: P on the host (an eager jnp.diag compiles in every process)
+        P = device_array(np.diag(np.asarray(al.sigmas) ** 2))
+    else:
+        P = jnp.diag(sigmas**2)
     return FilterState(x=x0, P=P, pending=pending)
 
 

@@ -965,14 +965,18 @@ def _run_pool_inner(tasks, todo, finish, workers: int, cache: Optional[str]) -> 
 
     level = logging.getLogger("jaxslam").getEffectiveLevel()
     pending = list(todo)
-    while pending:
+
+    def new_pool(n: int):
+        """A pool of ``n`` workers, forked or spawned as :func:`worker_start_method` says now; a
+        forked worker's inherited native pools cut to its share of ``workers``."""
         method = worker_start_method()
-        ctx = mp.get_context(method)
-        init = (cache, level, max(1, _cpu_count() // workers) if method == "fork" else None)
-        log.debug("starting %d worker processes (%s)", min(workers, len(pending)), method)
-        with cf.ProcessPoolExecutor(
-            max_workers=min(workers, len(pending)), mp_context=ctx, initializer=_worker_init, initargs=init,
-        ) as pool:
+        log.debug("starting %d worker processes (%s)", n, method)
+        threads = max(1, _cpu_count() // workers) if method == "fork" else None
+        return cf.ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context(method),
+                                      initializer=_worker_init, initargs=(cache, level, threads))
+
+    while pending:
+        with new_pool(min(workers, len(pending))) as pool:
             futs = {pool.submit(process_task, tasks[i]): i for i in pending}
             broken = []
             for fut in cf.as_completed(futs):
@@ -986,10 +990,7 @@ def _run_pool_inner(tasks, todo, finish, workers: int, cache: Optional[str]) -> 
         # a worker died (killed, out of memory, crash in native code): the pool cannot tell
         # which task killed it. Run each unfinished task alone, in its own pool, once.
         for i in sorted(broken):
-            method = worker_start_method()
-            init = (cache, level, max(1, _cpu_count() // workers) if method == "fork" else None)
-            with cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context(method),
-                                        initializer=_worker_init, initargs=init) as pool:
+            with new_pool(1) as pool:
                 try:
                     finish(i, pool.submit(process_task, tasks[i]).result())
                 except BrokenProcessPool as exc:

@@ -18,6 +18,7 @@ whole rotation about the vertical goes into yaw; no value or gradient is NaN the
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -28,6 +29,7 @@ __all__ = [
     "rot_y",
     "rot_z",
     "euler_to_matrix",
+    "euler_to_matrix_jit",
     "matrix_to_euler",
     "euler_to_quat",
     "quat_to_euler",
@@ -69,6 +71,11 @@ def euler_to_matrix(rpy: Float[Array, "3"]) -> Float[Array, "3 3"]:
             jnp.stack([-sp, cp * sr, cp * cr]),
         ]
     )
+
+
+# for host-side calls (alignment, IMU mounting): run eagerly, each of its operations would be
+# compiled separately in every process (one executable here)
+euler_to_matrix_jit = jax.jit(euler_to_matrix)
 
 
 def matrix_to_euler(R: Float[Array, "3 3"]) -> Float[Array, "3"]:

@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 
-import jax
 import numpy as np
 
 from jaxslam.lie import euler as _euler
@@ -47,10 +46,6 @@ class Alignment:
     sigmas: np.ndarray  # (15,) 1-sigma of the initial error state
     method: str  # "dual_antenna" or "gnss_course"
 
-
-
-# jitted: run eagerly, each of its operations would be compiled separately in every process
-_euler_to_matrix = jax.jit(_euler.euler_to_matrix)
 
 def level(accel_frd: np.ndarray) -> tuple[float, float, float]:
     """``(roll, pitch, spread)`` from specific-force samples (M, 3); spread is the rms
@@ -150,7 +145,7 @@ def align(
     start = int(np.searchsorted(t, t_fix, side="left")) - 1
     w0 = int(np.searchsorted(t, t[start] - win_ns, side="left"))
     roll, pitch, spread = level(np.asarray(accel_frd)[max(w0, 0) : start + 1])
-    lev = _euler_to_matrix(np.array([roll, pitch, 0.0]))
+    lev = _euler.euler_to_matrix_jit(np.array([roll, pitch, 0.0]))
     lev = np.asarray(lev)
     if method == "dual_antenna":
         y2f = fixes[1][1][k_fix[1]]
@@ -168,7 +163,7 @@ def align(
         i = k_fix[0]
         if i + 1 < t1.size:
             v0 = (y1[i + 1] - y1[i]) / ((t1[i + 1] - t1[i]) * 1e-9)
-    R = np.asarray(_euler_to_matrix(np.array([roll, pitch, yaw])))
+    R = np.asarray(_euler.euler_to_matrix_jit(np.array([roll, pitch, yaw])))
     p0 = y1[k_fix[0]] - R @ lever_arms[0]
     sig_rp = float(np.hypot(max(sigma_roll_pitch, 3.0 * spread), sigma_accel_bias / gravity))
     sig_v = sigma_velocity
